@@ -1,0 +1,48 @@
+# blind_planner: two commands on a fresh machine.
+#   make demo   set up .venv and run the paper's case study (lambda 1 vs 300)
+#   make test   set up .venv and run lint + the whole test suite (what CI runs)
+
+PYTHON ?= python3.11
+VENV   := .venv
+PY     := $(VENV)/bin/python
+PIP    := $(PY) -m pip
+PKG_SOURCES := $(shell find blind_planner msg_adapters -name '*.py' 2>/dev/null) $(wildcard config/*.yaml models/*) setup.py setup.cfg package.xml
+DEMO_OUT ?= runs/case_study
+PYTEST_ARGS ?=
+
+.PHONY: venv demo test lint clean
+
+venv: $(VENV)/.package-stamp
+
+$(PY):
+	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "make: $(PYTHON) not found (Python 3.11 is required)"; exit 2; }
+	$(PYTHON) -m venv $(VENV)
+	$(PIP) install --quiet --upgrade "pip==26.3" "setuptools==80.9.0" "wheel==0.45.1"
+
+$(VENV)/.deps-stamp: $(PY) requirements.txt requirements-test.txt
+	$(PIP) install --quiet -r requirements-test.txt
+	@touch $@
+
+# Installed the way colcon installs an ament_python package: the venv is an ament prefix,
+# executables go to lib/blind_planner (where `ros2 run` looks), data to share/blind_planner.
+$(VENV)/.package-stamp: $(VENV)/.deps-stamp $(PKG_SOURCES)
+	@rm -rf build/blind_planner.egg-info
+	@mkdir -p build
+	$(PY) setup.py --quiet egg_info --egg-base build \
+	    install --prefix $(abspath $(VENV)) --single-version-externally-managed \
+	    --record build/install_manifest.txt --install-scripts $(abspath $(VENV))/lib/blind_planner \
+	    >build/install.log 2>&1 || { cat build/install.log; exit 1; }
+	@ln -sf ../lib/blind_planner/blind-planner $(VENV)/bin/blind-planner
+	@touch $@
+
+demo: venv
+	$(VENV)/bin/blind-planner compare --scenario config/case_study.yaml --lambdas 1 300 --out $(DEMO_OUT)
+
+lint: venv
+	$(VENV)/bin/ruff check .
+
+test: venv lint
+	$(PY) -m pytest -q $(PYTEST_ARGS)
+
+clean:
+	rm -rf build $(VENV) .pytest_cache .ruff_cache

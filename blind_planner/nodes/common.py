@@ -1,0 +1,82 @@
+"""Shared plumbing for the five nodes: QoS profiles, topic names, scenario loading, ``main`` runner.
+
+Nodes stay thin: they decode messages with ``msg_adapters``, call the ROS-free algorithm modules,
+and encode the results.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from ..config import Scenario
+from ..errors import BlindPlannerError
+
+# Topic names (relative, so ``-r __ns:=/uav1`` pushes the whole system into a namespace).
+CLOCK = "/clock"
+GROUND_TRUTH_POSE = "ground_truth/pose"
+GROUND_TRUTH_ODOM = "ground_truth/odom"
+POSE = "pose"
+CMD_VEL = "cmd_vel"
+APPLIED_CMD = "blind_planner/applied_cmd"
+GOAL_POSE = "goal_pose"
+PLAN = "plan"
+ABSTRACTION = "blind_planner/abstraction"
+POLICY = "blind_planner/policy"
+MARKERS = "blind_planner/markers"
+STATUS = "blind_planner/status"
+GATE_TICK = "blind_planner/gate_tick"
+IDENTIFICATION_TICK = "blind_planner/identification_tick"
+PLANNER_TICK = "blind_planner/planner_tick"
+CONTROLLER_STATE = "blind_planner/controller_state"
+
+#: Per-step data (poses, commands, lockstep ticks): reliable, deep enough that no step is lost.
+STEP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+#: Latched documents (abstraction, policy, plan, markers, goal): late joiners get the latest one.
+LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+#: Status messages.
+STATUS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.VOLATILE)
+
+
+def load_scenario_parameter(node: Node) -> Scenario:
+    """Declare and read the ``scenario_file`` parameter; raise ConfigError with the path at fault."""
+    node.declare_parameter("scenario_file", "")
+    path = node.get_parameter("scenario_file").get_parameter_value().string_value
+    if not path:
+        from ..errors import ConfigError
+        raise ConfigError("scenario_file", "parameter is required (path of a scenario YAML file)")
+    return Scenario.load(path)
+
+
+def run_node(factory: Callable[[], Node], args=None) -> int:
+    """Create the node, spin until Ctrl-C / SIGTERM / external shutdown, always shut down cleanly.
+
+    Returns the process exit code: 0 on a clean stop, 2 on a configuration error.
+    """
+    # rclpy's default signal handlers turn SIGINT and SIGTERM into a context shutdown, which ends
+    # spin() with ExternalShutdownException (or KeyboardInterrupt for SIGINT).
+    rclpy.init(args=args)
+    node = None
+    code = 0
+    try:
+        node = factory()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except BlindPlannerError as exc:
+        print(f"[{getattr(node, 'get_name', lambda: 'node')()}] error: {exc}", file=sys.stderr, flush=True)
+        code = 2
+    finally:
+        if node is not None:
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.try_shutdown()
+    return code
