@@ -1,18 +1,148 @@
-"""`controller` node (skeleton: joins the graph, publishes its status; filled in by the closed-loop work)."""
+"""`controller` node: publishes ``cmd_vel`` each control step (modes in controller_core).
 
+Step k runs once it has the planner's tick k, the identification tick k (observed flag and the
+excitation request), pose k when observed, and the abstraction and policy versions those ticks
+name. It publishes ``cmd_vel`` (TwistStamped, stamp t_k), its per-step state on
+``blind_planner/controller_state`` and events (mode changes, sight lost/regained, unintended
+transitions, the blind watchdog) on ``blind_planner/status``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from geometry_msgs.msg import PoseStamped, TwistStamped
 from rclpy.node import Node
+from std_msgs.msg import String
 
-from .common import load_scenario_parameter, run_node
+from msg_adapters import decode_json, encode_json, input_to_twist, pose_to_state
+
+from ..abstraction import Abstraction, Policy
+from ..controller_core import ControllerCore
+from ..errors import MessageError
+from .common import (
+    ABSTRACTION,
+    CMD_VEL,
+    CONTROLLER_STATE,
+    IDENTIFICATION_TICK,
+    LATCHED_QOS,
+    PLANNER_TICK,
+    POLICY,
+    POSE,
+    STATUS,
+    STATUS_QOS,
+    STEP_QOS,
+    load_scenario_parameter,
+    run_node,
+)
+from .lockstep import RepeatCache, StampBuffer
+
+NODE_NAME = "controller"
 
 
-class Skeleton(Node):
-    def __init__(self):
-        super().__init__("controller")
+class Controller(Node):
+    def __init__(self) -> None:
+        super().__init__(NODE_NAME)
         self.scenario = load_scenario_parameter(self)
+        self.core = ControllerCore(self.scenario)
+        self.dt_ns = int(round(1e9 / float(self.scenario["control.rate_hz"])))
+        self.n, self.m = self.scenario.n, self.scenario.m
+        self.ident_ticks, self.plan_ticks, self.poses = StampBuffer(), StampBuffer(), StampBuffer()
+        self.abstractions: dict[int, Abstraction] = {}
+        self.policies: dict[int, Policy] = {}
+        self.next_stamp = 0
+        self.repeats = RepeatCache()
+        self.cmd_pub = self.create_publisher(TwistStamped, CMD_VEL, STEP_QOS)
+        self.state_pub = self.create_publisher(String, CONTROLLER_STATE, STEP_QOS)
+        self.status_pub = self.create_publisher(String, STATUS, STATUS_QOS)
+        self.create_subscription(String, IDENTIFICATION_TICK, self._on_ident_tick, STEP_QOS)
+        self.create_subscription(String, PLANNER_TICK, self._on_plan_tick, STEP_QOS)
+        self.create_subscription(PoseStamped, POSE, self._on_pose, STEP_QOS)
+        self.create_subscription(String, ABSTRACTION, self._on_abstraction, LATCHED_QOS)
+        self.create_subscription(String, POLICY, self._on_policy, LATCHED_QOS)
+
+    def _decode(self, msg: String, schema: str, topic: str) -> dict | None:
+        try:
+            return decode_json(msg, schema, topic)
+        except MessageError as exc:
+            self.get_logger().error(f"dropped a bad message: {exc}")
+            return None
+
+    def _on_ident_tick(self, msg: String) -> None:
+        d = self._decode(msg, "blind_planner/tick", IDENTIFICATION_TICK)
+        if d is not None and int(d["stamp_ns"]) >= self.next_stamp:
+            self.ident_ticks.put(int(d["stamp_ns"]), d)
+            self._advance()
+
+    def _on_plan_tick(self, msg: String) -> None:
+        d = self._decode(msg, "blind_planner/tick", PLANNER_TICK)
+        if d is None:
+            return
+        stamp = int(d["stamp_ns"])
+        if stamp < self.next_stamp:
+            for m in self.repeats.get(stamp) or []:
+                self.cmd_pub.publish(m)
+            return
+        self.plan_ticks.put(stamp, d)
+        self._advance()
+
+    def _on_pose(self, msg: PoseStamped) -> None:
+        try:
+            x, stamp = pose_to_state(msg, self.n, topic=POSE)
+        except MessageError as exc:
+            self.get_logger().error(f"dropped a bad pose: {exc}")
+            return
+        if stamp >= self.next_stamp:
+            self.poses.put(stamp, x)
+            self._advance()
+
+    def _on_abstraction(self, msg: String) -> None:
+        d = self._decode(msg, "blind_planner/abstraction", ABSTRACTION)
+        if d is not None:
+            a = Abstraction.from_dict(d)
+            self.abstractions = {v: x for v, x in self.abstractions.items() if v >= a.version - 2}
+            self.abstractions[a.version] = a
+            self._advance()
+
+    def _on_policy(self, msg: String) -> None:
+        d = self._decode(msg, "blind_planner/policy", POLICY)
+        if d is not None:
+            p = Policy.from_dict(d)
+            self.policies = {v: x for v, x in self.policies.items() if v >= p.version - 2}
+            self.policies[p.version] = p
+            self._advance()
+
+    def _advance(self) -> None:
+        while self.next_stamp in self.plan_ticks and self.next_stamp in self.ident_ticks:
+            stamp = self.next_stamp
+            itick, ptick = self.ident_ticks.get(stamp), self.plan_ticks.get(stamp)
+            observed = bool(itick["observed"])
+            if observed and stamp not in self.poses:
+                return
+            av, pv = int(itick["abstraction_version"]), int(ptick["policy_version"])
+            if (av and av not in self.abstractions) or (pv and pv not in self.policies):
+                return
+            abstraction = self.abstractions.get(av)
+            policy = self.policies.get(pv)
+            exc_u = itick.get("excitation_u")
+            x = self.poses.get(stamp) if observed else None
+            out = self.core.step(stamp, x, abstraction, policy, None if exc_u is None else np.asarray(exc_u, float))
+            cmd = input_to_twist(out.u, stamp)
+            self.cmd_pub.publish(cmd)
+            self.repeats.put(stamp, [cmd])
+            self.state_pub.publish(encode_json("blind_planner/status", {
+                "kind": "controller_state", "node": NODE_NAME, "stamp_ns": stamp, "mode": out.mode.value,
+                "tile": out.tile, "tile_blind": bool(out.tile_blind)}))
+            for e in out.events:
+                level = "error" if e["event"] == "blind_too_long" else "ok"
+                self.status_pub.publish(encode_json("blind_planner/status", {
+                    "node": NODE_NAME, "level": level, "stamp_ns": stamp, "mode": out.mode.value, **e}))
+            self.next_stamp = stamp + self.dt_ns
+            for buf in (self.ident_ticks, self.plan_ticks, self.poses):
+                buf.prune_before(self.next_stamp)
 
 
 def main(args=None) -> int:
-    return run_node(Skeleton, args)
+    return run_node(Controller, args)
 
 
 if __name__ == "__main__":

@@ -1,18 +1,136 @@
-"""`identification` node (skeleton: joins the graph, publishes its status; filled in by the closed-loop work)."""
+"""`identification` node: per-tile affine identification, reachability and blind-tile risk.
 
+Wraps :class:`blind_planner.identification_core.IdentificationCore`. Step k is processed once it
+has gate tick k, pose k (when the tick says observed) and, in lockstep, ``cmd_vel`` k-1 (the
+command whose effect pose k shows). It then publishes the abstraction on
+``blind_planner/abstraction`` (latched, versioned JSON, only when it changed) and its own tick
+``blind_planner/identification_tick`` ``{stamp_ns, observed, abstraction_version, excitation_u,
+tile}`` that the planner and controller wait for.
+"""
+
+from __future__ import annotations
+
+from geometry_msgs.msg import PoseStamped, TwistStamped
 from rclpy.node import Node
+from std_msgs.msg import String
 
-from .common import load_scenario_parameter, run_node
+from msg_adapters import decode_json, encode_json, pose_to_state, twist_to_input
+
+from ..errors import MessageError
+from ..identification_core import IdentificationCore
+from .common import (
+    ABSTRACTION,
+    CMD_VEL,
+    GATE_TICK,
+    IDENTIFICATION_TICK,
+    LATCHED_QOS,
+    POSE,
+    STATUS,
+    STATUS_QOS,
+    STEP_QOS,
+    load_scenario_parameter,
+    run_node,
+)
+from .lockstep import RepeatCache, StampBuffer
+
+NODE_NAME = "identification"
 
 
-class Skeleton(Node):
-    def __init__(self):
-        super().__init__("identification")
+class Identification(Node):
+    def __init__(self) -> None:
+        super().__init__(NODE_NAME)
         self.scenario = load_scenario_parameter(self)
+        self.declare_parameter("lockstep", bool(self.scenario["sim.lockstep"]) and
+                               float(self.scenario["sim.real_time_factor"]) == 0.0)
+        self.lockstep = bool(self.get_parameter("lockstep").value)
+        self.core = IdentificationCore(self.scenario)
+        self.dt_ns = int(round(1e9 / float(self.scenario["control.rate_hz"])))
+        self.n, self.m = self.scenario.n, self.scenario.m
+        self.ticks, self.poses, self.cmds = StampBuffer(), StampBuffer(), StampBuffer()
+        self.next_stamp = 0
+        self.repeats = RepeatCache()
+        self.abstraction_pub = self.create_publisher(String, ABSTRACTION, LATCHED_QOS)
+        self.tick_pub = self.create_publisher(String, IDENTIFICATION_TICK, STEP_QOS)
+        self.status_pub = self.create_publisher(String, STATUS, STATUS_QOS)
+        self.create_subscription(String, GATE_TICK, self._on_tick, STEP_QOS)
+        self.create_subscription(PoseStamped, POSE, self._on_pose, STEP_QOS)
+        self.create_subscription(TwistStamped, CMD_VEL, self._on_cmd, STEP_QOS)
+        self.get_logger().info(f"{len(self.core.builder.partition)} tiles, "
+                               f"{len(self.core.builder.partition.blind_ids())} blind; lockstep={self.lockstep}")
+
+    # -- inputs ---------------------------------------------------------------------------------
+    def _on_tick(self, msg: String) -> None:
+        try:
+            tick = decode_json(msg, "blind_planner/tick", GATE_TICK)
+            stamp = int(tick["stamp_ns"])
+        except (MessageError, KeyError, TypeError, ValueError) as exc:
+            self.get_logger().error(f"dropped a bad gate tick: {exc}")
+            return
+        if stamp < self.next_stamp:
+            for m in self.repeats.get(stamp) or []:
+                self.tick_pub.publish(m)
+            return
+        self.ticks.put(stamp, bool(tick["observed"]))
+        self._advance()
+
+    def _on_pose(self, msg: PoseStamped) -> None:
+        try:
+            x, stamp = pose_to_state(msg, self.n, topic=POSE)
+        except MessageError as exc:
+            self.get_logger().error(f"dropped a bad pose: {exc}")
+            return
+        if stamp >= self.next_stamp:
+            self.poses.put(stamp, x)
+            self._advance()
+
+    def _on_cmd(self, msg: TwistStamped) -> None:
+        try:
+            u, stamp = twist_to_input(msg, self.m, topic=CMD_VEL)
+        except MessageError as exc:
+            self.get_logger().error(f"dropped a bad command: {exc}")
+            return
+        self.cmds.put(stamp, u)
+        self._advance()
+
+    # -- the step -------------------------------------------------------------------------------
+    def _advance(self) -> None:
+        while self.next_stamp in self.ticks:
+            stamp = self.next_stamp
+            observed = self.ticks.get(stamp)
+            if observed and stamp not in self.poses:
+                return
+            prev = stamp - self.dt_ns
+            if prev >= 0 and prev not in self.cmds:
+                if self.lockstep:
+                    return
+            u_prev = self.cmds.get(prev) if prev >= 0 else None
+            if u_prev is None and prev >= 0:
+                u_prev = self.cmds.latest_at_or_before(prev)
+            x = self.poses.get(stamp) if observed else None
+            out = self.core.step(stamp, x, u_prev)
+            messages = []
+            if out.abstraction is not None:
+                self.abstraction_pub.publish(encode_json("blind_planner/abstraction", out.abstraction.to_dict()))
+            version = self.core.abstraction.version if self.core.abstraction is not None else 0
+            tick = encode_json("blind_planner/tick", {
+                "node": NODE_NAME, "stamp_ns": stamp, "observed": bool(observed), "abstraction_version": version,
+                "excitation_u": None if out.excitation_u is None else [float(v) for v in out.excitation_u],
+                "tile": out.tile})
+            self.tick_pub.publish(tick)
+            messages.append(tick)
+            self.repeats.put(stamp, messages)
+            for e in out.events:
+                if e.get("event") in ("tile_identified", "abstraction"):
+                    self.status_pub.publish(encode_json("blind_planner/status", {
+                        "node": NODE_NAME, "level": "ok", "stamp_ns": stamp, **e}))
+            self.next_stamp = stamp + self.dt_ns
+            self.ticks.prune_before(self.next_stamp)
+            self.poses.prune_before(self.next_stamp)
+            self.cmds.prune_before(prev)
 
 
 def main(args=None) -> int:
-    return run_node(Skeleton, args)
+    return run_node(Identification, args)
 
 
 if __name__ == "__main__":

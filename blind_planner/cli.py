@@ -1,0 +1,196 @@
+"""The ``blind-planner`` command: validate a scenario, run it, compare lambdas, inspect topics.
+
+Exit status: 0 success, 1 a run failed (or was interrupted), 2 a bad scenario or bad arguments
+(argparse's own errors included). Scenarios are validated before any process starts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from .config import Scenario
+from .errors import ConfigError
+from .recording import write_json_atomic
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+
+
+def _add_scenario_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", required=True, metavar="FILE", help="scenario YAML file")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY.PATH=VALUE",
+                   help="override one scenario value (YAML syntax), e.g. --set risk.lambda=300; repeatable")
+
+
+def _add_run_args(p: argparse.ArgumentParser) -> None:
+    from .orchestrator import DEFAULT_STARTUP_TIMEOUT_S, DEFAULT_WALL_LIMIT_S
+    from .processes import LAUNCHERS
+
+    p.add_argument("--out", required=True, metavar="DIR", help="run folder (created; files are overwritten)")
+    p.add_argument("--no-progress", action="store_true", help="no progress line (it only shows on a terminal)")
+    p.add_argument("--record", action=argparse.BooleanOptionalAction, default=True,
+                   help="write a rosbag2 (MCAP) recording to DIR/bag (default: on)")
+    p.add_argument("--wall-limit", type=float, default=DEFAULT_WALL_LIMIT_S, metavar="S",
+                   help=f"end the run as timeout after S wall seconds (0: no limit; default {DEFAULT_WALL_LIMIT_S:g})")
+    p.add_argument("--startup-timeout", type=float, default=DEFAULT_STARTUP_TIMEOUT_S, metavar="S",
+                   help=f"seconds the nodes get to join the ROS graph (default {DEFAULT_STARTUP_TIMEOUT_S:g})")
+    p.add_argument("--launcher", choices=LAUNCHERS, default="auto",
+                   help="node executables: installed (lib/blind_planner), module (python -m), or auto "
+                        "(installed when present)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``blind-planner`` (all subcommands)."""
+    from . import topics_cli
+
+    parser = argparse.ArgumentParser(
+        prog="blind-planner",
+        description="Risk-aware motion planning under unknown dynamics with hybrid observations.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("validate", help="validate a scenario and print it resolved (defaults filled in)")
+    _add_scenario_args(p)
+
+    p = sub.add_parser("run", help="run the closed loop once and record it")
+    _add_scenario_args(p)
+    _add_run_args(p)
+
+    p = sub.add_parser("compare", help="one run per risk.lambda value, then a comparison table")
+    _add_scenario_args(p)
+    p.add_argument("--lambdas", type=float, nargs="+", required=True, metavar="L", help="risk.lambda values")
+    _add_run_args(p)
+
+    topics_cli.add_parser(sub)
+    return parser
+
+
+def _load(args: argparse.Namespace, extra: Sequence[str] = ()) -> Scenario:
+    return Scenario.load(args.scenario, list(args.overrides) + list(extra))
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    import yaml
+
+    try:
+        scenario = _load(args)
+    except ConfigError as exc:
+        print(exc, file=sys.stderr)
+        return EXIT_USAGE
+    sys.stdout.write(yaml.safe_dump(scenario.data, sort_keys=False))
+    return EXIT_OK
+
+
+def _run_one(scenario: Scenario, out: Path, args: argparse.Namespace):
+    from . import orchestrator
+
+    return orchestrator.run(scenario, out, record=args.record, progress=not args.no_progress,
+                            wall_limit_s=args.wall_limit or None, startup_timeout_s=args.startup_timeout,
+                            launcher=args.launcher)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from .orchestrator import summary_line
+
+    try:
+        scenario = _load(args)
+    except ConfigError as exc:
+        print(exc, file=sys.stderr)
+        return EXIT_USAGE
+    outcome = _run_one(scenario, Path(args.out), args)
+    print(summary_line(outcome.metrics))
+    print(f"run folder: {args.out}")
+    return EXIT_OK if outcome.success else EXIT_FAILED
+
+
+def lambda_label(value: float) -> str:
+    """Folder-safe text of a lambda value: 1.0 -> '1', 300.0 -> '300', 0.5 -> '0.5'."""
+    return f"{value:g}"
+
+
+def yaml_float(value: float) -> str:
+    """Float text that YAML 1.1 (PyYAML) reads back as a float: 1e-05 -> '1.0e-05'."""
+    text = repr(float(value))
+    if "e" in text:
+        mantissa, exp = text.split("e")
+        text = f"{mantissa if '.' in mantissa else mantissa + '.0'}e{exp if exp[0] in '+-' else '+' + exp}"
+    return text
+
+
+def compare_entry(lam: float, run_dir: Path, metrics: dict) -> dict:
+    """One compare.json entry: the run's metrics without the scenario, plus lambda and folder."""
+    entry = {k: v for k, v in metrics.items() if k != "scenario"}
+    entry["lambda"] = lam
+    entry["run_dir"] = str(run_dir)
+    return entry
+
+
+def compare_table(entries: Sequence[dict]) -> str:
+    """Text table: lambda, route (through the blind region or around it), times, result."""
+    def num(v):
+        return "-" if v is None else f"{v:.2f}"
+
+    header = ("lambda", "route", "traversal [s]", "blind [s]", "blind tiles", "result")
+    rows = [header]
+    for e in entries:
+        route = "through blind region" if (e.get("blind_tiles_entered") or 0) > 0 else "around blind region"
+        rows.append((lambda_label(e["lambda"]), route, num(e.get("traversal_time_s")), num(e.get("blind_time_s")),
+                     str(e.get("blind_tiles_entered")), e.get("result", "?")))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(header))]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from .results import RunResult
+
+    out = Path(args.out)
+    try:  # every scenario is validated before the first run starts
+        scenarios = [(lam, _load(args, [f"risk.lambda={yaml_float(lam)}"])) for lam in args.lambdas]
+    except ConfigError as exc:
+        print(exc, file=sys.stderr)
+        return EXIT_USAGE
+    out.mkdir(parents=True, exist_ok=True)
+    entries: list[dict] = []
+    all_ok = True
+    for lam, scenario in scenarios:
+        run_dir = out / f"lambda_{lambda_label(lam)}"
+        print(f"== lambda = {lambda_label(lam)} -> {run_dir}", flush=True)
+        outcome = _run_one(scenario, run_dir, args)
+        entries.append(compare_entry(lam, run_dir, outcome.metrics))
+        write_json_atomic(out / "compare.json", entries)
+        all_ok = all_ok and outcome.success
+        if outcome.result is RunResult.INTERRUPTED:
+            print("interrupted: the remaining runs are skipped", file=sys.stderr)
+            all_ok = False
+            break
+    print(compare_table(entries))
+    print(f"comparison: {out / 'compare.json'}")
+    return EXIT_OK if all_ok and len(entries) == len(scenarios) else EXIT_FAILED
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``blind-planner``; returns the exit status."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse: 2 on a usage error, 0 for --help
+        return int(exc.code) if isinstance(exc.code, int) else EXIT_USAGE
+    commands = {"validate": cmd_validate, "run": cmd_run, "compare": cmd_compare, "topics": _cmd_topics}
+    try:
+        return commands[args.command](args)
+    except KeyboardInterrupt:  # before the orchestrator took over the signals, or in a tool
+        print("interrupted", file=sys.stderr)
+        return EXIT_FAILED
+
+
+def _cmd_topics(args: argparse.Namespace) -> int:
+    from . import topics_cli
+
+    return topics_cli.run(args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

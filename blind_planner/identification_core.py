@@ -1,0 +1,109 @@
+"""The identification node's per-step logic, free of ROS (paper §III-A, §III-B).
+
+Per control step ``k`` it receives the measured pose (or ``None`` when blind) and the command
+applied over the previous step, and
+
+* on each tile entry with a pose, refines the partition along the segment to the target
+  (paper §III-B) and starts an :class:`~blind_planner.identification.OnlineIdentifier` if the tile
+  is observed and not yet identified (prior: the nearest identified tile's model, re-centred);
+* while identifying, feeds the identifier and proposes the next excitation input (the controller
+  plays it in ``IDENTIFY`` mode);
+* when an identification is ready, stores the model and rebuilds the abstraction.
+
+The very first identification has no prior: its probes cannot cancel the drift, so the robot may
+leave the start tile before the fit is ready. That identifier then keeps going across the tile
+boundary until it is ready and its model is assigned to the tile where it started. Later ones have
+a prior (drift cancelled from the first step); if the robot still leaves the tile, the identifier
+is dropped and the new tile gets its own.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .abstraction import Abstraction
+from .abstraction_builder import AbstractionBuilder
+from .config import Scenario
+from .identification import OnlineIdentifier
+
+
+@dataclass
+class IdentificationOutput:
+    abstraction: Abstraction | None          # a new abstraction when it changed, else None
+    excitation_u: np.ndarray | None          # proposed input while identifying, else None
+    tile: int | None
+    events: list[dict] = field(default_factory=list)
+
+
+class IdentificationCore:
+    def __init__(self, scenario: Scenario):
+        self.s = scenario
+        self.builder = AbstractionBuilder(scenario)
+        self.dt = scenario.dt
+        self.tile: int | None = None
+        self.identifier: OnlineIdentifier | None = None
+        self.identifier_tile: int | None = None
+        self.last: tuple[float, np.ndarray | None] | None = None   # (t, x) of the previous step
+        self.abstraction: Abstraction | None = None
+        ip = scenario["identification"]
+        self.max_condition = float(ip["max_condition"])
+        self.excitation_amplitude = float(ip["excitation_amplitude"])
+        self.n_identified_samples = 0
+
+    def _start_identifier(self, tile: int) -> None:
+        box = self.builder.partition.box(tile)
+        self.identifier = OnlineIdentifier(box, self.s.input_box, self.dt, prior=self.builder.prior_for(tile),
+                                           excitation_amplitude=0.5 * self.excitation_amplitude)
+        self.identifier_tile = tile
+
+    def step(self, t_ns: int, x: np.ndarray | None, u_prev: np.ndarray | None) -> IdentificationOutput:
+        t = t_ns * 1e-9
+        events: list[dict] = []
+        rebuild = self.abstraction is None
+        # 1. The previous step's sample is complete now that u_prev is known.
+        if self.identifier is not None and self.last is not None and u_prev is not None:
+            self.identifier.add(self.last[0], self.last[1], u_prev)
+            if self.identifier.ready():
+                res = self.identifier.result()
+                self.builder.add_identified(self.identifier_tile, res.model)
+                events.append({"event": "tile_identified", "tile": self.identifier_tile,
+                               "samples": res.n_samples, "residual_rms": res.residual_rms,
+                               "condition": res.condition_number})
+                self.identifier = None
+                rebuild = True
+        # 2. Tile entry with a pose: refine and maybe start identifying.
+        if x is not None:
+            tile = self.builder.partition.locate(x)
+            if tile != self.tile:
+                if self.builder.refine_toward_target(x):
+                    rebuild = True
+                    tile = self.builder.partition.locate(x)
+                events.append({"event": "tile_entry", "tile": tile})
+                self.tile = tile
+            if (self.identifier is not None and self.identifier_tile != tile
+                    and self.identifier.prior is not None):
+                # With a prior the drift is cancelled from the first step, so a new tile gets its own
+                # identifier; only the very first (prior-less) identification runs across tiles.
+                events.append({"event": "identification_abandoned", "tile": self.identifier_tile})
+                self.identifier = None
+            if (self.identifier is None and tile not in self.builder.models
+                    and not self.builder.partition.is_blind(tile)):
+                self._start_identifier(tile)
+        else:
+            self.tile = None
+        abstraction = None
+        if rebuild:
+            self.abstraction = self.builder.build(t_ns)
+            abstraction = self.abstraction
+            events.append({"event": "abstraction", "version": abstraction.version,
+                           "build_s": self.builder.stats.wall_time_s, "blind_solved": self.builder.stats.blind_solved})
+        excitation = None
+        if self.identifier is not None and x is not None:
+            excitation = self.identifier.next_input(x, t)
+        self.last = (t, None if x is None else np.asarray(x, dtype=float))
+        if self.identifier is not None and x is None:
+            # Sight lost while identifying: drop this identifier (its samples stop here).
+            self.identifier = None
+        return IdentificationOutput(abstraction, excitation, self.tile, events)

@@ -1,0 +1,364 @@
+"""`quadrotor_sim` node: owns sim time, integrates the true dynamics from ``cmd_vel``, publishes the truth.
+
+Lockstep protocol, sim side (docs/ARCHITECTURE.md "Lockstep time protocol"): for step k (sim time
+``t_k = k * period_ns``) publish ``/clock`` = t_k, ``ground_truth/pose`` and ``ground_truth/odom``
+stamped t_k, then wait for ``cmd_vel`` stamped exactly t_k; older stamps are dropped (debug log), newer
+ones are errors (logged, ignored). The command is clipped to the input box (counted, throttled
+warning) or, if not finite/decodable, replaced by the last valid command (logged, counted); it is
+echoed on ``blind_planner/applied_cmd`` stamped t_k and held over [t_k, t_{k+1}). With no command
+after ``resend_period_s`` wall seconds the step-k outputs are republished (downstream dedupes by
+stamp). Before step 0 the node waits for a ``ground_truth/pose`` subscriber and a ``cmd_vel``
+publisher, then ``startup_settle_s`` (default 0.5 s wall) more so that discovery of the peers' other
+endpoints (``/clock``, ``applied_cmd`` readers...) completes before the first, volatile, step-0 messages.
+
+Real-time mode (``real_time_factor`` > 0): steps on a steady wall timer of ``dt / real_time_factor``
+and never waits; it applies the newest command whose stamp is at most ``command_timeout_s`` sim
+seconds older than t_k, otherwise the zero command (``u = 0``, "no commanded velocity"; under the
+case-study dynamics the drift f(x), about -4.5 m/s per axis, still moves the vehicle). At start-up
+it waits only for a ``ground_truth/pose`` subscriber: a missing controller is what the stale-command
+fallback is for.
+
+Either mode stops stepping at the first step with ``t_k >= sim.max_sim_time`` (status event
+``max_sim_time``). Leaving the workspace logs an error and publishes a status with event
+``left_workspace`` (level error); the sim keeps going, the run's monitor decides.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+from geometry_msgs.msg import PoseStamped, TwistStamped
+from nav_msgs.msg import Odometry
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock as ClockMsg
+from std_msgs.msg import String
+
+from msg_adapters import encode_json, input_to_twist, ns_to_stamp, stamp_to_ns, state_to_pose, twist_to_input
+
+from ..errors import ConfigError, MessageError
+from ..sim_core import TRACKING_MODES, CommandFilter, SimCore, WorkspaceMonitor
+from .common import (
+    APPLIED_CMD,
+    CLOCK,
+    CMD_VEL,
+    GROUND_TRUTH_ODOM,
+    GROUND_TRUTH_POSE,
+    STATUS,
+    STATUS_QOS,
+    STEP_QOS,
+    load_scenario_parameter,
+    run_node,
+)
+
+NODE_NAME = "quadrotor_sim"
+#: Minimum wall seconds between two throttled warnings of the same kind.
+WARN_THROTTLE_S = 5.0
+#: Minimum wall seconds between two routine status messages (events are sent at once).
+STATUS_PERIOD_S = 1.0
+#: Wall seconds between start-up log lines while waiting for peers.
+STARTUP_LOG_PERIOD_S = 3.0
+
+
+class QuadrotorSim(Node):
+    """PyBullet quadrotor driven by the true dynamics; see the module docstring for the protocol."""
+
+    def __init__(self) -> None:
+        super().__init__(NODE_NAME)
+        self.scenario = load_scenario_parameter(self)
+        s = self.scenario
+        p = self._read_parameters()
+        self.lockstep_mode = p["real_time_factor"] == 0.0
+        if not p["lockstep"] and self.lockstep_mode:
+            raise ConfigError("real_time_factor", "lockstep is false, so real_time_factor must be > 0 "
+                                                  "(the real-time speed-up); got 0")
+        if p["lockstep"] and not self.lockstep_mode:
+            self.get_logger().warning(f"real_time_factor = {p['real_time_factor']} > 0 selects real-time mode; "
+                                      "the lockstep parameter is ignored")
+        self.params = p
+        self.period_ns = int(round(1e9 / p["rate_hz"]))
+        self.dt = self.period_ns * 1e-9
+        self.final_step = -(-int(round(float(s["sim.max_sim_time"]) * 1e9)) // self.period_ns)
+        self.timeout_ns = int(round(p["command_timeout_s"] * 1e9))
+        self.core = SimCore(s.dynamics(), s.start, self.dt, altitude=float(s["sim.altitude"]),
+                            tracking=p["tracking"], gui=p["gui"])
+        self.rng = np.random.default_rng(p["seed"])  # reserved: the simulator has no random element yet
+        self.commands = CommandFilter(s.input_box)
+        self.workspace = WorkspaceMonitor(s.workspace)
+        self.m = s.m
+
+        self.k = 0
+        self.started = False
+        self.finished = False
+        self.stale_count = 0
+        self.resend_count = 0
+        self.older_count = 0
+        self.newer_count = 0
+        self.latest_cmd: tuple[int, np.ndarray] | None = None  # real-time mode: (stamp_ns, checked command)
+        self._last_publish_wall = 0.0
+        self._last_warn: dict[str, float] = {}
+        self._status_dirty = True
+        self._last_status_wall = -math.inf
+        self._startup_t0 = time.monotonic()
+        self._startup_logged = -math.inf
+        self._ready_since: float | None = None
+
+        self.clock_pub = self.create_publisher(ClockMsg, CLOCK, STEP_QOS)
+        self.pose_pub = self.create_publisher(PoseStamped, GROUND_TRUTH_POSE, STEP_QOS)
+        self.odom_pub = self.create_publisher(Odometry, GROUND_TRUTH_ODOM, STEP_QOS)
+        self.applied_pub = self.create_publisher(TwistStamped, APPLIED_CMD, STEP_QOS)
+        self.status_pub = self.create_publisher(String, STATUS, STATUS_QOS)
+        self.cmd_sub = self.create_subscription(TwistStamped, CMD_VEL, self._on_cmd, STEP_QOS)
+
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._steady = steady
+        self.startup_timer = self.create_timer(0.05, self._startup_check, clock=steady)
+        self.resend_timer = None
+        if self.lockstep_mode:
+            self.resend_timer = self.create_timer(min(0.1, p["resend_period_s"] / 4.0), self._resend_check,
+                                                  clock=steady, autostart=False)
+        self.step_timer = None
+        self.status_timer = self.create_timer(STATUS_PERIOD_S / 2.0, self._status_tick, clock=steady)
+        mode = "lockstep" if self.lockstep_mode else f"real-time x{p['real_time_factor']:g}"
+        self.get_logger().info(
+            f"{mode}, dt = {self.dt:g} s, tracking = {p['tracking']}, start = {s.start.tolist()}, "
+            f"final step {self.final_step} (t = {self.final_step * self.dt:g} s), seed = {p['seed']}")
+
+    # -- parameters ----------------------------------------------------------------------------
+    def _read_parameters(self) -> dict:
+        s = self.scenario
+        defaults = {"rate_hz": float(s["control.rate_hz"]), "lockstep": bool(s["sim.lockstep"]),
+                    "real_time_factor": float(s["sim.real_time_factor"]), "tracking": str(s["sim.tracking"]),
+                    "seed": int(s["sim.seed"]), "command_timeout_s": float(s["sim.command_timeout_s"]),
+                    "gui": bool(s["sim.gui"]), "resend_period_s": 1.0, "startup_settle_s": 0.5}
+        p = {}
+        for name, default in defaults.items():
+            self.declare_parameter(name, default)
+            p[name] = self.get_parameter(name).value
+        for name in ("rate_hz", "command_timeout_s", "resend_period_s", "startup_settle_s"):
+            value = p[name]
+            positive = name != "startup_settle_s"
+            finite = isinstance(value, (int, float)) and math.isfinite(value)
+            if not finite or value < 0 or (positive and value == 0):
+                raise ConfigError(name, f"must be a {'positive' if positive else 'non-negative'} number, got {value!r}")
+            p[name] = float(value)
+        rtf = p["real_time_factor"]
+        if not isinstance(rtf, (int, float)) or not math.isfinite(rtf) or rtf < 0:
+            raise ConfigError("real_time_factor", f"must be a non-negative number, got {rtf!r}")
+        p["real_time_factor"] = float(rtf)
+        if p["tracking"] not in TRACKING_MODES:
+            raise ConfigError("tracking", f"must be one of {list(TRACKING_MODES)}, got {p['tracking']!r}")
+        return p
+
+    # -- helpers -------------------------------------------------------------------------------
+    def t_ns(self, k: int | None = None) -> int:
+        return (self.k if k is None else k) * self.period_ns
+
+    def _warn_throttled(self, kind: str, text: str) -> None:
+        now = time.monotonic()
+        if now - self._last_warn.get(kind, -math.inf) >= WARN_THROTTLE_S:
+            self._last_warn[kind] = now
+            self.get_logger().warning(text)
+
+    def _publish_step(self) -> None:
+        """Publish /clock, ground_truth/pose and ground_truth/odom for the current step."""
+        t = self.t_ns()
+        self.clock_pub.publish(ClockMsg(clock=ns_to_stamp(t)))
+        x = self.core.x
+        z = self.core.altitude_now()
+        pose = state_to_pose(x, t, "map", z)
+        self.pose_pub.publish(pose)
+        odom = Odometry()
+        odom.header = pose.header
+        odom.child_frame_id = "base_link"
+        odom.pose.pose = pose.pose
+        v = self.core.velocity
+        odom.twist.twist.linear.x = float(v[0])
+        if v.shape[0] > 1:
+            odom.twist.twist.linear.y = float(v[1])
+        if v.shape[0] > 2:
+            odom.twist.twist.linear.z = float(v[2])
+        self.odom_pub.publish(odom)
+        self._last_publish_wall = time.monotonic()
+
+    def _check_command(self, msg: TwistStamped) -> np.ndarray:
+        """Decode, validate and clip one command; returns the command to apply (m,)."""
+        try:
+            u, _ = twist_to_input(msg, self.m, topic=CMD_VEL)
+            decision = self.commands.apply(u)
+        except MessageError as exc:
+            decision = self.commands.reject(str(exc))
+        if decision.rejected:
+            self.get_logger().error(f"rejected command stamped {stamp_to_ns(msg.header.stamp)} ns: {decision.reason}; "
+                                    f"keeping the last valid command {decision.u.tolist()} "
+                                    f"({self.commands.rejected_count} rejected so far)")
+        elif decision.clipped:
+            self._warn_throttled("clip", f"{decision.reason}; {self.commands.clipped_count} command(s) clipped "
+                                         "so far")
+        self._status_dirty = True
+        return decision.u
+
+    def _advance(self, u: np.ndarray) -> None:
+        """Echo the applied command for step k, integrate [t_k, t_{k+1}) and publish step k+1."""
+        self.applied_pub.publish(input_to_twist(u, self.t_ns()))
+        if self.k >= self.final_step:
+            self._finish()
+            return
+        x = self.core.step(u)
+        self.k += 1
+        event = self.workspace.update(x)
+        if event == "left":
+            self.get_logger().error(f"left the workspace at t = {self.k * self.dt:.3f} s, x = {x.tolist()}")
+            self._publish_status(event="left_workspace")
+        elif event == "reentered":
+            self.get_logger().info(f"re-entered the workspace at t = {self.k * self.dt:.3f} s, x = {x.tolist()}")
+            self._publish_status(event="reentered_workspace")
+        self._publish_step()
+        self._status_dirty = True
+        if self.k >= self.final_step and not self.lockstep_mode:
+            self._finish()
+
+    def _finish(self) -> None:
+        if self.finished:
+            return
+        self.finished = True
+        for timer in (self.resend_timer, self.step_timer):
+            if timer is not None:
+                timer.cancel()
+        self.get_logger().info(f"sim.max_sim_time reached at step {self.k} (t = {self.k * self.dt:g} s); "
+                               "stopped stepping")
+        self._publish_status(event="max_sim_time")
+
+    # -- start-up ------------------------------------------------------------------------------
+    def _startup_check(self) -> None:
+        subs = self.pose_pub.get_subscription_count()
+        pubs = self.cmd_sub.get_publisher_count()
+        ready = subs >= 1 and (pubs >= 1 or not self.lockstep_mode)
+        now = time.monotonic()
+        if ready and self._ready_since is None:
+            self._ready_since = now
+        elif not ready:
+            self._ready_since = None
+        if ready and now - self._ready_since < self.params["startup_settle_s"]:
+            return  # peers just appeared: let discovery of their other endpoints finish
+        if not ready:
+            if now - self._startup_logged >= STARTUP_LOG_PERIOD_S:
+                self._startup_logged = now
+                need = f"a {GROUND_TRUTH_POSE} subscriber (have {subs})"
+                if self.lockstep_mode:
+                    need += f" and a {CMD_VEL} publisher (have {pubs})"
+                self.get_logger().info(f"waiting for {need}; {now - self._startup_t0:.0f} s so far")
+            return
+        self.startup_timer.cancel()
+        self.started = True
+        self.get_logger().info(f"peers present ({subs} pose subscriber(s), {pubs} command publisher(s)); "
+                               "publishing step 0")
+        self._publish_step()
+        self._publish_status()
+        if self.lockstep_mode:
+            self.resend_timer.reset()
+        else:
+            period = self.dt / self.params["real_time_factor"]
+            self.step_timer = self.create_timer(period, self._realtime_tick, clock=self._steady)
+
+    # -- lockstep --------------------------------------------------------------------------------
+    def _on_cmd(self, msg: TwistStamped) -> None:
+        stamp = stamp_to_ns(msg.header.stamp)
+        if not self.started:
+            self.get_logger().debug(f"command stamped {stamp} ns before step 0 was published: ignored")
+            return
+        t = self.t_ns()
+        if stamp > t:
+            self.newer_count += 1
+            self._status_dirty = True
+            self.get_logger().error(f"command stamped {stamp} ns is newer than the current step t_k = {t} ns: "
+                                    "ignored (a controller must answer the step it was given)")
+            return
+        if self.lockstep_mode:
+            if stamp < t or self.finished:
+                self.older_count += 1
+                self.get_logger().debug(f"command stamped {stamp} ns is for an earlier step (t_k = {t} ns): dropped")
+                return
+            self._advance(self._check_command(msg))
+        else:
+            if self.latest_cmd is not None and stamp <= self.latest_cmd[0]:
+                self.older_count += 1
+                self.get_logger().debug(f"command stamped {stamp} ns is not newer than the latest one: dropped")
+                return
+            self.latest_cmd = (stamp, self._check_command(msg))
+
+    def _resend_check(self) -> None:
+        if self.finished or not self.started:
+            return
+        if time.monotonic() - self._last_publish_wall >= self.params["resend_period_s"]:
+            self.resend_count += 1
+            self._status_dirty = True
+            self.get_logger().info(f"no command for step {self.k} (t = {self.t_ns()} ns) after "
+                                   f"{self.params['resend_period_s']:g} s: republishing it "
+                                   f"({self.resend_count} resend(s) so far)")
+            self._publish_step()
+
+    # -- real time -------------------------------------------------------------------------------
+    def _realtime_tick(self) -> None:
+        if self.finished:
+            return
+        t = self.t_ns()
+        if self.latest_cmd is not None and t - self.latest_cmd[0] <= self.timeout_ns:
+            u = self.latest_cmd[1]
+        else:
+            u = np.zeros(self.m)
+            self.stale_count += 1
+            age = ("none received" if self.latest_cmd is None
+                   else f"newest is {(t - self.latest_cmd[0]) * 1e-9:.3f} s old")
+            self._warn_throttled("stale", f"no command within command_timeout_s = "
+                                          f"{self.params['command_timeout_s']:g} s ({age}): applying the zero "
+                                          f"command; {self.stale_count} stale step(s)")
+        self._advance(u)
+
+    # -- status ----------------------------------------------------------------------------------
+    def status_payload(self) -> dict:
+        if not self.workspace.inside:
+            level, message = "error", "outside the workspace"
+        elif self.commands.rejected_count or self.newer_count or self.stale_count or self.commands.clipped_count:
+            level, message = "warn", "running; some commands were clipped, rejected, stale or out of step"
+        else:
+            level, message = "ok", "running"
+        if not self.started:
+            message = "waiting for peers"
+        elif self.finished:
+            message = "max_sim_time reached; stopped stepping"
+        return {"node": NODE_NAME, "level": level, "message": message,
+                "mode": "lockstep" if self.lockstep_mode else "real_time", "step": self.k,
+                "stamp_ns": self.t_ns(), "sim_time_s": self.k * self.dt, "x": self.core.x.tolist(),
+                "clipped": self.commands.clipped_count, "rejected": self.commands.rejected_count,
+                "stale": self.stale_count, "resends": self.resend_count, "ignored_older": self.older_count,
+                "ignored_newer": self.newer_count, "inside_workspace": self.workspace.inside,
+                "workspace_exits": self.workspace.exits, "finished": self.finished}
+
+    def _publish_status(self, event: str | None = None) -> None:
+        data = self.status_payload()
+        if event is not None:
+            data["event"] = event
+            if event == "left_workspace":
+                data["level"], data["message"] = "error", "left the workspace"
+        self.status_pub.publish(encode_json("blind_planner/status", data))
+        self._status_dirty = False
+        self._last_status_wall = time.monotonic()
+
+    def _status_tick(self) -> None:
+        if self._status_dirty and time.monotonic() - self._last_status_wall >= STATUS_PERIOD_S:
+            self._publish_status()
+
+    def destroy_node(self) -> None:
+        self.core.close()
+        super().destroy_node()
+
+
+def main(args=None) -> int:
+    return run_node(QuadrotorSim, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,59 @@
+"""From the policy to one open-loop schedule across the nominal blind sequence (paper §IV-C).
+
+Starting in the blind tile that contains the entry state, follow the policy's intended successors
+through blind tiles until the first observed tile (paper: ``a_k = pi*(v_k), v_{k+1} = tau(v_k,
+a_k)`` until ``v_K in V_obs``) and hand the legs to :func:`open_loop.build_schedule`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .abstraction import Abstraction, Policy
+
+#: Longest nominal blind sequence followed (guards against policy cycles).
+MAX_LEGS = 64
+
+
+def nominal_blind_legs(entry_state, abstraction: Abstraction, policy: Policy):
+    """``(legs, final_observed_tile)`` for the blind sequence from the tile containing ``entry_state``.
+
+    Returns ``([], None)`` when the entry state is not in a blind tile with a usable policy action.
+    """
+    from .open_loop import Leg
+
+    tile = abstraction.locate(entry_state)
+    legs = []
+    seen = set()
+    while tile is not None and abstraction.tiles[tile].blind and tile not in seen and len(legs) < MAX_LEGS:
+        seen.add(tile)
+        action = policy.actions.get(tile)
+        if action is None:
+            return [], None
+        facet, successor = action
+        info = abstraction.tiles[tile]
+        match = [a for a in info.blind_actions if a.facet == facet and a.successor == successor]
+        if not match:
+            return [], None
+        a = match[0]
+        legs.append(Leg(info.box, facet, a.nominal, a.vertex_inputs, tile_id=tile))
+        tile = successor
+    if tile is None or abstraction.tiles[tile].blind:
+        return [], None
+    return legs, tile
+
+
+def build_blind_schedule(entry_state, abstraction: Abstraction, policy: Policy, dt: float, robust: bool = True,
+                         max_time: float = 60.0, input_box=None):
+    """``(OpenLoopSchedule, expected first observed tile)`` or None when no blind sequence applies."""
+    from .open_loop import build_schedule
+
+    entry_state = np.asarray(entry_state, dtype=float)
+    legs, final_tile = nominal_blind_legs(entry_state, abstraction, policy)
+    if not legs:
+        return None
+    # The entry state may sit a hair outside the first blind box (it was predicted one step ahead).
+    box = legs[0].box
+    entry = np.clip(entry_state, box.lo, box.hi)
+    schedule = build_schedule(entry, legs, dt, max_time=max_time, robust=robust, input_box=input_box)
+    return schedule, final_tile

@@ -1,0 +1,275 @@
+"""What a run leaves in its folder: trajectory.csv, events.jsonl, metrics.json and a rosbag2 (MCAP).
+
+All writers here are ROS-free (the bag takes CDR bytes as received from rclpy's raw
+subscriptions), write as they go so that an interrupted run keeps what it saw, and format
+deterministically so that two lockstep runs of one scenario can be compared byte for byte.
+"""
+
+from __future__ import annotations
+
+import bisect
+import csv
+import json
+import math
+import os
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+#: Rows wait for their inputs until the true pose this many steps later has arrived, then go out
+#: with empty fields (in lockstep an input that late never comes).
+ROW_LAG_STEPS = 100
+#: rosbag2 metadata version written (9 is what Jazzy's rosbag2 writes).
+BAG_VERSION = 9
+
+
+def fmt_float(v: float) -> str:
+    """Shortest round-trip text of a float (``repr``), the CSV's one float format."""
+    return repr(float(v))
+
+
+def write_json_atomic(path: str | Path, data: Any) -> Path:
+    """Write ``data`` as indented JSON via a temporary file and a rename (never a half file)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=True, allow_nan=False) + "\n")
+    os.replace(tmp, path)
+    return path
+
+
+def _json_safe(value: Any) -> Any:
+    """Replace non-finite floats by None so a record never fails to serialise."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
+
+
+class EventLog:
+    """events.jsonl: one JSON object per line with the sim time of the event, flushed per line.
+
+    Line keys: ``event`` (name), ``t`` (sim seconds or null), ``stamp_ns`` (int or null) and the
+    event's own fields.
+    """
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self._fh = open(self.path, "w", encoding="utf-8")
+        self.count = 0
+
+    def emit(self, event: str, stamp_ns: int | None, **fields: Any) -> dict:
+        record = {"event": event, "stamp_ns": stamp_ns, "t": None if stamp_ns is None else stamp_ns / 1e9}
+        record.update(_json_safe(fields))
+        if self._fh is not None:
+            self._fh.write(json.dumps(record, sort_keys=True, separators=(",", ":")) + "\n")
+            self._fh.flush()
+            self.count += 1
+        return record
+
+    def close(self) -> None:
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
+
+
+class TrajectoryWriter:
+    """trajectory.csv: ``t,x1..xn,u1..um,observed,tile,mode``, one row per control step, stamp order.
+
+    A row is keyed by the step stamp (integer ns) and filled from four streams: the true state,
+    the applied command over [t, next t), the gate's observed flag and the controller's tile and
+    mode. It is written once all four are in, or once the true pose ``lag_steps`` steps later has
+    arrived, or at :meth:`close`; missing inputs are empty fields. Data for a stamp already
+    written, or later than :meth:`set_end`'s stamp, is ignored (and counted in ``late``).
+    """
+
+    def __init__(self, path: str | Path, n: int, m: int, lag_steps: int = ROW_LAG_STEPS):
+        self.path = Path(path)
+        self.n, self.m, self.lag_steps = n, m, lag_steps
+        self._fh = open(self.path, "w", encoding="utf-8", newline="")
+        self._fh.write(",".join(columns(n, m)) + "\n")
+        self._fh.flush()
+        self._rows: dict[int, dict[str, Any]] = {}
+        self._pose_stamps: list[int] = []  # pending rows' pose stamps, ascending
+        self._last_written: int | None = None
+        self._end: int | None = None
+        self.rows_written = 0
+        self.late = 0
+
+    def _accept(self, stamp: int) -> dict | None:
+        if (self._last_written is not None and stamp <= self._last_written) or (
+                self._end is not None and stamp > self._end):
+            self.late += 1
+            return None
+        return self._rows.setdefault(stamp, {})
+
+    def add(self, stamp: int, key: str, value: Any) -> None:
+        """Set one input of the row at ``stamp`` (key: x, u, observed, ctrl) unless already set."""
+        row = self._accept(stamp)
+        if row is None or key in row:
+            return
+        row[key] = value
+        if key == "x":
+            self._insert_pose_stamp(stamp)
+        self.flush()
+
+    def _insert_pose_stamp(self, stamp: int) -> None:
+        stamps = self._pose_stamps
+        if not stamps or stamp > stamps[-1]:
+            stamps.append(stamp)
+        else:
+            bisect.insort(stamps, stamp)
+
+    def set_end(self, stamp: int | None) -> None:
+        """Freeze the table at ``stamp``: later rows are dropped, later data ignored."""
+        self._end = stamp
+        if stamp is not None:
+            for s in [s for s in self._rows if s > stamp]:
+                del self._rows[s]
+            self._pose_stamps = [s for s in self._pose_stamps if s <= stamp]
+
+    @staticmethod
+    def _complete(row: dict) -> bool:
+        return all(k in row for k in ("x", "u", "observed", "ctrl"))
+
+    def pending_complete(self) -> bool:
+        """True when every row not yet written has all four inputs."""
+        return all(self._complete(r) for r in self._rows.values())
+
+    def flush(self, force: bool = False) -> int:
+        """Write the rows that are ready (all of them with ``force``); return how many."""
+        written = 0
+        while self._rows:
+            head = min(self._rows)
+            row = self._rows[head]
+            later_poses = len(self._pose_stamps) - self._bisect_right(head)
+            if not (force or self._complete(row) or later_poses >= self.lag_steps):
+                break
+            self._write_row(head, row)
+            del self._rows[head]
+            if self._pose_stamps and self._pose_stamps[0] <= head:
+                self._pose_stamps = self._pose_stamps[self._bisect_right(head):]
+            self._last_written = head
+            written += 1
+        if written:
+            self._fh.flush()
+        return written
+
+    def _bisect_right(self, stamp: int) -> int:
+        return bisect.bisect_right(self._pose_stamps, stamp)
+
+    def _write_row(self, stamp: int, row: dict) -> None:
+        x = row.get("x")
+        u = row.get("u")
+        fields = [fmt_float(stamp / 1e9)]
+        fields += [fmt_float(v) for v in x] if x is not None else [""] * self.n
+        fields += [fmt_float(v) for v in u] if u is not None else [""] * self.m
+        obs = row.get("observed")
+        fields.append("" if obs is None else ("1" if obs else "0"))
+        tile, mode = row.get("ctrl", (None, None))
+        fields += [_cell(tile), _cell(mode)]
+        self._fh.write(",".join(fields) + "\n")
+        self.rows_written += 1
+
+    def close(self) -> None:
+        """Write every remaining row and close the file."""
+        if self._fh is None:
+            return
+        self.flush(force=True)
+        self._fh.close()
+        self._fh = None
+
+
+def _cell(value: Any) -> str:
+    """A CSV cell for a tile id or mode: plain text, JSON for lists, quoted when it needs it."""
+    if value is None:
+        return ""
+    text = value if isinstance(value, str) else json.dumps(value, separators=(",", ":"))
+    if any(c in text for c in ',"\n\r'):
+        text = '"' + text.replace('"', '""') + '"'
+    return text
+
+
+class BagWriter:
+    """rosbag2 folder in MCAP storage, from serialized (CDR) messages as rclpy delivers them.
+
+    ``topics`` maps the resolved topic name to ``(msgtype, latched)``, msgtype like
+    ``geometry_msgs/msg/PoseStamped``; message definitions come from rosbags' Jazzy type store.
+    Latched topics are declared with transient-local offered QoS so a player republishes them so.
+    """
+
+    def __init__(self, path: str | Path, topics: dict[str, tuple[str, bool]], version: int = BAG_VERSION):
+        from rosbags.rosbag2 import StoragePlugin, Writer
+        from rosbags.typesys import Stores, get_typestore
+
+        self.path = Path(path)
+        self.typestore = get_typestore(Stores.ROS2_JAZZY)
+        self._writer = Writer(self.path, version=version, storage_plugin=StoragePlugin.MCAP)
+        self._writer.open()
+        self._connections = {}
+        self.counts: dict[str, int] = {}
+        for topic, (msgtype, latched) in topics.items():
+            self._connections[topic] = self._writer.add_connection(
+                topic, msgtype, typestore=self.typestore, offered_qos_profiles=[_bag_qos(latched)])
+            self.counts[topic] = 0
+
+    def write(self, topic: str, data: bytes | memoryview, stamp_ns: int) -> None:
+        """Append one CDR message with log time ``stamp_ns`` (ignored once closed)."""
+        if self._writer is None:
+            return
+        self._writer.write(self._connections[topic], int(stamp_ns), bytes(data))
+        self.counts[topic] += 1
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+
+
+def _bag_qos(latched: bool):
+    from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+
+    zero = QosTime(sec=0, nsec=0)
+    return Qos(history=QosHistory.KEEP_LAST, depth=1 if latched else 200, reliability=QosReliability.RELIABLE,
+               durability=QosDurability.TRANSIENT_LOCAL if latched else QosDurability.VOLATILE,
+               deadline=zero, lifespan=zero, liveliness=QosLiveliness.AUTOMATIC,
+               liveliness_lease_duration=zero, avoid_ros_namespace_conventions=False)
+
+
+def read_bag_counts(path: str | Path) -> dict[str, int]:
+    """Messages per topic in a rosbag2 folder (read back with rosbags' Reader)."""
+    from rosbags.rosbag2 import Reader
+
+    counts: dict[str, int] = {}
+    with Reader(Path(path)) as reader:
+        for conn, _t, _raw in reader.messages():
+            counts[conn.topic] = counts.get(conn.topic, 0) + 1
+    return counts
+
+
+def read_trajectory(path: str | Path) -> tuple[list[str], list[list[str]]]:
+    """Header and rows of a trajectory.csv as text cells (for tests and tools)."""
+    with open(path, newline="", encoding="utf-8") as fh:
+        rows = list(csv.reader(fh))
+    return rows[0], rows[1:]
+
+
+def read_events(path: str | Path) -> list[dict]:
+    with open(path, encoding="utf-8") as fh:
+        return [json.loads(line) for line in fh if line.strip()]
+
+
+def dedupe_consecutive(items: Iterable[Any]) -> list[Any]:
+    """``[a, a, b, a]`` -> ``[a, b, a]``."""
+    out: list[Any] = []
+    for it in items:
+        if not out or out[-1] != it:
+            out.append(it)
+    return out
+
+
+def columns(n: int, m: int) -> list[str]:
+    """CSV header for state dimension n and input dimension m."""
+    return ["t"] + [f"x{i + 1}" for i in range(n)] + [f"u{i + 1}" for i in range(m)] + ["observed", "tile", "mode"]

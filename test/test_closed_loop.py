@@ -1,0 +1,51 @@
+"""The whole loop in one process (no ROS): success through a blind region, blindness, determinism."""
+
+import numpy as np
+import pytest
+
+from blind_planner.closed_loop import run_closed_loop
+from blind_planner.config import Scenario
+from blind_planner.results import RunResult
+
+
+@pytest.fixture(scope="module")
+def ci_run():
+    scenario = Scenario.load("config/ci_small.yaml")
+    return scenario, run_closed_loop(scenario)
+
+
+def test_reaches_the_target_through_the_blind_region(ci_run):
+    scenario, res = ci_run
+    assert res.result is RunResult.SUCCEEDED, res.failure_reason
+    last = res.rows[-1]
+    assert np.linalg.norm(last.x - scenario.target) <= scenario["target_tolerance"]
+    assert res.metrics["blind_time_s"] > 0
+    assert res.metrics["blind_tiles_entered"] >= 1
+    modes = {r.mode for r in res.rows}
+    assert {"IDENTIFY", "REACH", "BLIND_OPEN_LOOP", "FINAL_APPROACH"} <= modes
+
+
+def test_the_gate_blinded_every_step_inside_the_blind_box(ci_run):
+    scenario, res = ci_run
+    box = scenario.blind_regions[0]
+    inside = [r for r in res.rows if box.contains(r.x)]
+    assert inside, "the run never entered the blind box"
+    assert all(not r.observed for r in inside)
+    assert all(r.observed for r in res.rows if not box.contains(r.x))
+    assert all(r.mode in ("BLIND_OPEN_LOOP", "RECOVER") for r in res.rows if not r.observed)
+
+
+def test_commands_stay_in_the_input_box(ci_run):
+    scenario, res = ci_run
+    U = np.array([r.u for r in res.rows])
+    assert np.all(U >= scenario.input_box.lo - 1e-12) and np.all(U <= scenario.input_box.hi + 1e-12)
+
+
+def test_same_scenario_twice_is_identical():
+    scenario = Scenario.load("config/ci_small.yaml")
+    a = run_closed_loop(scenario, max_steps=25)
+    b = run_closed_loop(scenario, max_steps=25)
+    assert len(a.rows) == len(b.rows) > 20
+    for ra, rb in zip(a.rows, b.rows):
+        assert ra.t_ns == rb.t_ns and ra.mode == rb.mode and ra.tile == rb.tile
+        assert np.array_equal(ra.x, rb.x) and np.array_equal(ra.u, rb.u)
