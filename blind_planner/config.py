@@ -339,15 +339,20 @@ class Scenario:
 NODE_NAMES = ("quadrotor_sim", "observation_gate", "identification", "ssp_planner", "controller")
 
 
-def node_parameters(scenario: Scenario, scenario_file: str | Path) -> dict[str, dict]:
-    """Flat ROS parameters per node, derived from the scenario."""
+def node_parameters(scenario: Scenario, scenario_file: str | Path, monitored: bool = False) -> dict[str, dict]:
+    """Flat ROS parameters per node, derived from the scenario.
+
+    ``monitored``: a run monitor also subscribes ``ground_truth/pose``; the simulator then waits for
+    two subscribers (gate and monitor) before step 0, so the recording starts at step 0.
+    """
     common = {"use_sim_time": True, "scenario_file": str(scenario_file)}
     s = scenario
     return {
         "quadrotor_sim": {**common, "use_sim_time": False, "rate_hz": float(s["control.rate_hz"]),
                           "lockstep": bool(s["sim.lockstep"]), "real_time_factor": float(s["sim.real_time_factor"]),
                           "tracking": s["sim.tracking"], "seed": int(s["sim.seed"]),
-                          "command_timeout_s": float(s["sim.command_timeout_s"]), "gui": bool(s["sim.gui"])},
+                          "command_timeout_s": float(s["sim.command_timeout_s"]), "gui": bool(s["sim.gui"]),
+                          "min_pose_subscribers": 2 if monitored else 1, "startup_settle_s": 1.0 if monitored else 0.5},
         "observation_gate": {**common, "noise_std": float(s["gate.noise_std"]),
                              "drop_probability": float(s["gate.drop_probability"]), "seed": int(s["gate.seed"])},
         "identification": {**common},
@@ -356,13 +361,13 @@ def node_parameters(scenario: Scenario, scenario_file: str | Path) -> dict[str, 
     }
 
 
-def node_parameter_files(scenario: Scenario, out_dir: str | Path) -> dict[str, Path]:
+def node_parameter_files(scenario: Scenario, out_dir: str | Path, monitored: bool = False) -> dict[str, Path]:
     """Write the resolved scenario and one ROS params file per node into ``out_dir``; return the paths."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     scenario_file = scenario.dump(out_dir / "scenario.resolved.yaml")
     paths = {}
-    for node, params in node_parameters(scenario, scenario_file.resolve()).items():
+    for node, params in node_parameters(scenario, scenario_file.resolve(), monitored).items():
         p = out_dir / f"{node}.params.yaml"
         p.write_text(yaml.safe_dump({"/**": {"ros__parameters": params}}, sort_keys=True))
         paths[node] = p

@@ -303,7 +303,7 @@ def run(scenario: Scenario, out_dir: str | Path, *, record: bool = True, progres
         (out / stale).unlink(missing_ok=True)
     if (out / "bag").exists():
         shutil.rmtree(out / "bag")
-    params = node_parameter_files(scenario, out)
+    params = node_parameter_files(scenario, out, monitored=True)
     line = ProgressLine(stream if stream is not None else sys.stdout, enabled=progress)
     with StopRequest(handle_signals) as stop, domain_id_lease() as domain_id:
         env = isolated_env(domain_id, out / "ros_log")

@@ -132,7 +132,8 @@ class QuadrotorSim(Node):
         defaults = {"rate_hz": float(s["control.rate_hz"]), "lockstep": bool(s["sim.lockstep"]),
                     "real_time_factor": float(s["sim.real_time_factor"]), "tracking": str(s["sim.tracking"]),
                     "seed": int(s["sim.seed"]), "command_timeout_s": float(s["sim.command_timeout_s"]),
-                    "gui": bool(s["sim.gui"]), "resend_period_s": 1.0, "startup_settle_s": 0.5}
+                    "gui": bool(s["sim.gui"]), "resend_period_s": 1.0, "startup_settle_s": 0.5,
+                    "min_pose_subscribers": 1}
         p = {}
         for name, default in defaults.items():
             self.declare_parameter(name, default)
@@ -235,7 +236,7 @@ class QuadrotorSim(Node):
     def _startup_check(self) -> None:
         subs = self.pose_pub.get_subscription_count()
         pubs = self.cmd_sub.get_publisher_count()
-        ready = subs >= 1 and (pubs >= 1 or not self.lockstep_mode)
+        ready = subs >= max(1, int(self.params["min_pose_subscribers"])) and (pubs >= 1 or not self.lockstep_mode)
         now = time.monotonic()
         if ready and self._ready_since is None:
             self._ready_since = now

@@ -1,0 +1,315 @@
+"""Search for a case-study start / target / blind region where lambda flips the route.
+
+Goal (DESIGN §5): with everything else fixed, ``risk.lambda = 1`` crosses the blind region and
+``risk.lambda = 300`` goes around it and takes longer.
+
+Two stages:
+
+1. Planning-only screen (cheap). For each candidate an :class:`AbstractionBuilder` is made, the
+   observed tiles a robot would plausibly have identified when deciding are given the TRUE affine
+   linearisation at their centres (this tool's only use of the truth: it stands in for the
+   identification), the abstraction is built once (blind-tile results do not depend on lambda) and
+   the planner is solved for every lambda from a decision point. It reports whether the planned
+   route enters blind tiles, the values, the cost of the best route that avoids the blind region,
+   and the blind actions on the crossing route with their outcome probabilities.
+   Identification emulations (``--ident``): ``radius`` (observed tiles within ``--radius`` m of the
+   start) and ``approach`` (observed tiles within ``--radius`` m of the straight segment from the
+   start to the decision point, i.e. the tiles a robot has seen on its way there).
+2. Confirmation (``--confirm``): full :func:`~blind_planner.closed_loop.run_closed_loop` runs for
+   every lambda, at most ``--jobs`` (<= 2) processes at a time, with their metrics and wall time.
+
+Run: ``python -m blind_planner.tools.scenario_search [--quick] [--confirm N] [--json out.json]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..abstraction import FAILURE
+from ..abstraction_builder import AbstractionBuilder
+from ..config import Scenario
+from ..dynamics import true_affine_linearisation
+from ..planner_core import PlannerCore
+
+BASE = Path(__file__).resolve().parents[2] / "config" / "case_study.yaml"
+LAMBDAS = (1.0, 300.0)
+
+
+@dataclass
+class Candidate:
+    """A start, target and blind region (boxes as ``[[lo, hi], [lo, hi]]``)."""
+
+    name: str
+    start: list[float]
+    target: list[float]
+    blind: list[list[list[float]]]
+    decision: list[float] | None = None   # where the robot decides; default: the start
+    extra: list[str] = field(default_factory=list)
+
+    def overrides(self, lam: float | None = None, n_samples: int | None = None) -> list[str]:
+        out = [f"start={json.dumps(self.start)}", f"target={json.dumps(self.target)}",
+               f"blind_regions={json.dumps(self.blind)}", *self.extra]
+        if lam is not None:
+            out.append(f"risk.lambda={lam:g}")
+        if n_samples is not None:
+            out.append(f"risk.n_samples={n_samples}")
+        return out
+
+    def scenario(self, lam: float | None = None, n_samples: int | None = None, base: Path = BASE) -> Scenario:
+        return Scenario.load(base, self.overrides(lam, n_samples))
+
+
+# ---------------------------------------------------------------------------------------- screen
+def _identify(builder: AbstractionBuilder, scenario: Scenario, cand: Candidate, mode: str, radius: float) -> list:
+    """Give emulated identified models to the observed tiles selected by ``mode``; return their ids."""
+    p = builder.partition
+    dyn = scenario.dynamics()
+    start = np.asarray(cand.start, dtype=float)
+    point = start if cand.decision is None else np.asarray(cand.decision, dtype=float)
+    if mode == "approach":
+        # Refine as the robot would have on its way (toward the target from each visited point).
+        for s in np.linspace(0.0, 1.0, 9):
+            builder.refine_toward_target(start + s * (point - start))
+    chosen = []
+    for t in p.tile_ids():
+        if p.is_blind(t):
+            continue
+        c = p.box(t).center
+        if mode == "radius":
+            d = float(np.linalg.norm(c - start))
+        elif mode == "approach":
+            seg = point - start
+            s = 0.0 if not np.any(seg) else float(np.clip((c - start) @ seg / (seg @ seg), 0.0, 1.0))
+            d = float(np.linalg.norm(c - (start + s * seg)))
+        else:
+            raise ValueError(f"unknown identification mode {mode!r}")
+        if d <= radius:
+            chosen.append(t)
+    for t in chosen:
+        builder.add_identified(t, true_affine_linearisation(dyn, p.box(t).center))
+    return chosen
+
+
+def _without_blind(abstraction):
+    a = copy.copy(abstraction)
+    a.tiles = {}
+    for tid, info in abstraction.tiles.items():
+        info2 = copy.copy(info)
+        if info.blind:
+            info2.blind_actions = []
+        a.tiles[tid] = info2
+    return a
+
+
+def _route_rows(abstraction, route, policy, lam: float, d_obs) -> list[dict]:
+    rows = []
+    for tid in route:
+        info = abstraction.tiles[tid]
+        if not info.blind or tid not in policy.actions:
+            continue
+        facet, succ = policy.actions[tid]
+        act = next(b for b in info.blind_actions if b.facet == facet)
+        risky = {str(d): round(p, 4) for d, p in act.outcomes.items() if d != succ}
+        exp_cost = sum(p * (act.time_bound + (0.0 if d in (succ, FAILURE) else lam * d_obs(d)))
+                       for d, p in act.outcomes.items())
+        rows.append({"tile": tid, "center": info.box.center.tolist(), "facet": facet, "T": round(act.time_bound, 3),
+                     "p_intended": round(act.outcomes.get(succ, 0.0), 4), "unintended": risky,
+                     "paper_p_intended": round((act.paper_outcomes or {}).get(succ, float("nan")), 4),
+                     "expected_step_cost": round(exp_cost, 3)})
+    return rows
+
+
+def screen(cand: Candidate, mode: str = "approach", radius: float = 1.5, n_samples: int = 1000,
+           lambdas=LAMBDAS, verbose: bool = False) -> dict:
+    """Planning-only screen of one candidate (see the module docstring)."""
+    t0 = time.perf_counter()
+    scenario = cand.scenario(lambdas[0], n_samples)
+    builder = AbstractionBuilder(scenario)
+    ident = _identify(builder, scenario, cand, mode, radius)
+    abstraction = builder.build()
+    build_s = time.perf_counter() - t0
+    point = np.asarray(cand.start if cand.decision is None else cand.decision, dtype=float)
+    observed = [i.box.center for i in abstraction.tiles.values() if not i.blind]
+
+    def d_obs(t):
+        info = abstraction.tiles[t]
+        return 0.0 if not info.blind else float(min(np.linalg.norm(info.box.center - c) for c in observed))
+
+    out = {"name": cand.name, "start": cand.start, "target": cand.target, "blind": cand.blind,
+           "decision": point.tolist(), "mode": mode, "radius": radius, "identified": len(ident),
+           "blind_tiles": sum(1 for i in abstraction.tiles.values() if i.blind),
+           "blind_actions": sum(len(i.blind_actions) for i in abstraction.tiles.values()),
+           "build_s": round(build_s, 1), "lambda": {}}
+    avoid = PlannerCore(scenario, 1.0).step(0, point, _without_blind(abstraction), True)
+    out["avoid_value"] = None if avoid.policy is None else round(avoid.policy.values[avoid.policy.start_tile], 3)
+    for lam in lambdas:
+        planner = PlannerCore(scenario, lam)
+        res = planner.step(0, point, abstraction, True)
+        if res.policy is None:
+            out["lambda"][lam] = {"value": None, "reason": res.reason}
+            continue
+        pol = res.policy
+        blind_on_route = [t for t in pol.route if abstraction.tiles[t].blind]
+        out["lambda"][lam] = {"value": round(pol.values[pol.start_tile], 3), "route_len": len(pol.route),
+                              "blind_on_route": len(blind_on_route),
+                              "blind_steps": _route_rows(abstraction, pol.route, pol, lam, d_obs)}
+    l1, l2 = (out["lambda"][lam] for lam in (lambdas[0], lambdas[-1]))
+    out["flip"] = bool(l1.get("blind_on_route") and l2.get("blind_on_route") == 0)
+    if verbose:
+        print(json.dumps(out, indent=1, default=str))
+    return out
+
+
+def _row(r: dict) -> str:
+    def cell(lam):
+        v = r["lambda"].get(lam, {})
+        if v.get("value") is None:
+            return f"{'none':>8} {'-':>3}"
+        return f"{v['value']:8.1f} {v['blind_on_route']:3d}"
+    av = "-" if r["avoid_value"] is None else f"{r['avoid_value']:.1f}"
+    return (f"{r['name']:<22} {r['mode']:<8} {r['radius']:4.1f} {r['identified']:4d} {r['blind_tiles']:3d} "
+            f"{r['blind_actions']:4d} {r['build_s']:6.1f}  {cell(LAMBDAS[0])}  {cell(LAMBDAS[-1])}  {av:>8}  "
+            f"{'FLIP' if r['flip'] else ''}")
+
+
+HEADER = (f"{'candidate':<22} {'mode':<8} {'rad':>4} {'idn':>4} {'nb':>3} {'nba':>4} {'build':>6}  "
+          f"{'V(l=1)':>8} {'nb1':>3}  {'V(l=300)':>8} {'nb3':>3}  {'V(avoid)':>8}")
+
+
+# ---------------------------------------------------------------------------------------- survey
+FACETS = ("-x1", "+x1", "-x2", "+x2")
+
+
+def blind_action_survey(centers, dists, n_samples: int = 1000, h: float = 1.0, base: Path = BASE) -> list[dict]:
+    """Blind-tile actions of an ``h`` tile at each centre, Theta predicted from the TRUE linearisation
+    at distance ``d`` BEHIND the motion (where the robot came from), for every facet: admissible, T,
+    rho, the rollout exit probabilities per facet and the paper's intended probability."""
+    from .. import exit_probability
+    from ..geometry import Box
+    from ..models import predicted_model_set
+    from ..nominal_model import select_nominal_model, worst_case_exit_time
+
+    s = Scenario.load(base)
+    dyn = s.dynamics()
+    ib = s.input_box
+    L_df, L_g = float(s["lipschitz.L_df"]), float(s["lipschitz.L_g"])
+    side, exitm = float(s["reachability.side_margin"]), max(float(s["reachability.exit_margin"]), 0.1)
+    rows = []
+    for c in centers:
+        c = np.asarray(c, dtype=float)
+        box = Box(c - h / 2, c + h / 2)
+        for k in range(4):
+            axis, upper = k // 2, k % 2
+            back = np.zeros(2)
+            back[axis] = -1.0 if upper else 1.0
+            for d in dists:
+                theta = predicted_model_set(true_affine_linearisation(dyn, c + d * back), c, L_df, L_g)
+                sol = select_nominal_model(box, k, theta, ib, method="alternating", side_margin=side,
+                                           exit_margin=exitm)
+                row = {"center": c.tolist(), "facet": FACETS[k], "d": d, "admissible": bool(sol.admissible)}
+                if sol.admissible:
+                    T = worst_case_exit_time(box, k, sol)
+                    roll = exit_probability.tile_rollout_probabilities(box, k, sol, theta, s.dt, n_samples=n_samples,
+                                                                       seed=k, robust=True, input_box=ib)
+                    paper = exit_probability.paper_exit_probabilities(box, sol.vertex_inputs, theta,
+                                                                      n_samples=n_samples, seed=k)
+                    row.update(T=round(float(T), 3), rho=np.round(sol.rho, 3).tolist(),
+                               p=np.round(roll.p, 3).tolist(), stuck=round(float(roll.stuck), 3),
+                               paper_p=round(float(paper.p[k]), 3))
+                rows.append(row)
+                print(" ".join(f"{k}={v}" for k, v in row.items()), flush=True)
+    return rows
+
+
+# ---------------------------------------------------------------------------------------- confirm
+def _closed_loop_job(args) -> dict:
+    from ..closed_loop import run_closed_loop
+
+    cand, lam, n_samples = args
+    scenario = cand.scenario(lam, n_samples)
+    res = run_closed_loop(scenario)
+    m = res.metrics
+    keys = ("success", "result", "failure_reason", "traversal_time_s", "blind_time_s", "blind_tiles_entered",
+            "unintended_transitions", "replans", "identified_tiles", "sim_time_s", "wall_time_s", "tiles_visited")
+    out = {k: m.get(k) for k in keys}
+    out["name"], out["lambda"] = cand.name, lam
+    routes = [e for e in res.events if e.get("event") == "replanned"]
+    out["first_route"] = routes[0]["route"] if routes else None
+    out["first_value"] = routes[0]["value"] if routes else None
+    out["path"] = [[round(float(v), 2) for v in r.x] for r in res.rows[:: max(1, len(res.rows) // 40)]]
+    return out
+
+
+def confirm(cands: list[Candidate], n_samples: int | None = None, jobs: int = 2, lambdas=LAMBDAS) -> list[dict]:
+    jobs = max(1, min(2, jobs))
+    tasks = [(c, lam, n_samples) for c in cands for lam in lambdas]
+    with ProcessPoolExecutor(max_workers=jobs) as ex:
+        results = list(ex.map(_closed_loop_job, tasks))
+    for r in results:
+        tt = r["traversal_time_s"]
+        print(f"{r['name']:<22} lambda={r['lambda']:>5g} success={r['success']!s:<5} "
+              f"traversal={'-' if tt is None else f'{tt:.2f}'} s blind={r['blind_time_s']:.2f} s "
+              f"blind_tiles={r['blind_tiles_entered']} unintended={r['unintended_transitions']} "
+              f"replans={r['replans']} wall={r['wall_time_s']:.1f} s {r['failure_reason'] or ''}", flush=True)
+    return results
+
+
+# ---------------------------------------------------------------------------------------- candidates
+def candidates(quick: bool = False) -> list[Candidate]:
+    """Blind boxes several tiles across, on a route that moves with the drift (-x2 / -x1)."""
+    out = []
+    if quick:
+        return [Candidate("col3x3", [0.5, 5.5], [0.5, -5.5], [[[-1, 2], [-1, 2]]], [0.5, 2.5])]
+    for w in (3, 4):
+        for h in (2, 3, 4):
+            x0 = -1 if w == 3 else -2
+            out.append(Candidate(f"down_w{w}h{h}", [0.5, 5.5], [0.5, -5.5], [[[x0, x0 + w], [-1, -1 + h]]],
+                                 [0.5, -1 + h + 0.5]))
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="one candidate, fewer samples")
+    ap.add_argument("--ident", default="approach", choices=("approach", "radius"))
+    ap.add_argument("--radius", type=float, default=1.5)
+    ap.add_argument("--samples", type=int, default=None)
+    ap.add_argument("--confirm", type=int, default=0, help="closed-loop runs for the N best candidates")
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--verbose", action="store_true")
+    ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--survey", action="store_true", help="blind-action risk over a grid of tile centres")
+    args = ap.parse_args(argv)
+    if args.survey:
+        pts = [[x, y] for y in (5.5, 2.5, -0.5, -3.5) for x in (-3.5, -0.5, 2.5, 5.5)]
+        rows = blind_action_survey(pts, (1.0, 2.0, 3.0), args.samples or 1000)
+        if args.json:
+            args.json.write_text(json.dumps(rows, indent=1))
+        return 0
+    n = args.samples or (1000 if args.quick else 2000)
+    rows = []
+    print(HEADER, flush=True)
+    for cand in candidates(args.quick):
+        r = screen(cand, args.ident, args.radius, n, verbose=args.verbose)
+        rows.append(r)
+        print(_row(r), flush=True)
+    out = {"screen": rows}
+    if args.confirm:
+        best = sorted(rows, key=lambda r: (not r["flip"], r["build_s"]))[: args.confirm]
+        by_name = {c.name: c for c in candidates(args.quick)}
+        out["confirm"] = confirm([by_name[r["name"]] for r in best], n, args.jobs)
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=1, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

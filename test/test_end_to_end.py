@@ -1,0 +1,88 @@
+"""The five real node processes through the orchestrator, on the CI scenario.
+
+Asserts success, that the gate really blinded the controller (no `pose` message inside the blind
+box, while the true trajectory went through it), that the route matches lambda = 1 (through the
+blind region), that the ROS run reproduces the in-process closed loop exactly, and that two
+lockstep runs give byte-identical trajectory.csv files.
+"""
+
+import csv
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from rosbags.rosbag2 import Reader
+from rosbags.typesys import Stores, get_typestore
+
+from blind_planner.closed_loop import run_closed_loop
+from blind_planner.config import Scenario
+
+SCENARIO = "config/ci_small.yaml"
+pytestmark = pytest.mark.ros
+
+
+def _run(out, *extra):
+    cmd = [sys.executable, "-m", "blind_planner.cli", "run", "--scenario", SCENARIO, "--out", str(out),
+           "--no-progress", "--launcher", "module", "--wall-limit", "600", *extra]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    base = tmp_path_factory.mktemp("e2e")
+    first = _run(base / "a")
+    second = _run(base / "b")
+    return base, first, second
+
+
+def _poses(bag, topic):
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    out = []
+    with Reader(bag) as reader:
+        conns = [c for c in reader.connections if c.topic == topic]
+        for conn, _, raw in reader.messages(connections=conns):
+            m = ts.deserialize_cdr(raw, conn.msgtype)
+            out.append((m.pose.position.x, m.pose.position.y))
+    return np.array(out)
+
+
+def test_run_succeeds_through_the_blind_region(runs):
+    base, first, _ = runs
+    assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
+    metrics = json.loads((base / "a" / "metrics.json").read_text())
+    assert metrics["success"] is True and metrics["result"] == "succeeded"
+    assert metrics["blind_tiles_entered"] >= 1 and metrics["blind_time_s"] > 0     # lambda = 1 route
+    assert set(metrics["node_exit_codes"].values()) == {0}
+
+
+def test_gate_blinded_the_controller(runs):
+    base, _, _ = runs
+    box = Scenario.load(SCENARIO).blind_regions[0]
+    truth = _poses(base / "a" / "bag", "/ground_truth/pose")
+    measured = _poses(base / "a" / "bag", "/pose")
+    inside = [box.contains(p) for p in truth]
+    assert any(inside), "the true trajectory never entered the blind box"
+    assert len(measured) > 0 and not any(box.contains(p) for p in measured)
+
+
+def test_ros_run_matches_the_in_process_loop(runs):
+    base, _, _ = runs
+    reference = run_closed_loop(Scenario.load(SCENARIO))
+    with open(base / "a" / "trajectory.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == len(reference.rows)
+    for row, ref in zip(rows, reference.rows):
+        assert float(row["x1"]) == ref.x[0] and float(row["x2"]) == ref.x[1]
+        assert float(row["u1"]) == ref.u[0] and float(row["u2"]) == ref.u[1]
+        assert row["mode"] == ref.mode
+        assert (row["observed"] == "1") == ref.observed
+
+
+def test_two_lockstep_runs_are_identical(runs):
+    base, first, second = runs
+    assert first.returncode == 0 and second.returncode == 0
+    a = (base / "a" / "trajectory.csv").read_bytes()
+    b = (base / "b" / "trajectory.csv").read_bytes()
+    assert a == b and len(a) > 1000
