@@ -39,6 +39,8 @@ def _add_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--launcher", choices=LAUNCHERS, default="auto",
                    help="node executables: installed (lib/blind_planner), module (python -m), or auto "
                         "(installed when present)")
+    p.add_argument("--in-process", action="store_true",
+                   help="run the same per-step logic in this process without ROS (fast; no bag, no node logs)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -84,6 +86,10 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
 def _run_one(scenario: Scenario, out: Path, args: argparse.Namespace):
     from . import orchestrator
+
+    if getattr(args, "in_process", False):
+        from .closed_loop import run_to_folder
+        return run_to_folder(scenario, out)
 
     return orchestrator.run(scenario, out, record=args.record, progress=not args.no_progress,
                             wall_limit_s=args.wall_limit or None, startup_timeout_s=args.startup_timeout,

@@ -153,3 +153,49 @@ def summarise(scenario: Scenario, res: ClosedLoopResult, wall_time_s: float, abs
 
 
 __all__ = ["ClosedLoopResult", "Mode", "StepRecord", "run_closed_loop", "step_ns", "summarise"]
+
+
+@dataclass
+class FolderOutcome:
+    """What :func:`run_to_folder` returns (the fields the CLI uses, like the orchestrator's outcome)."""
+
+    result: RunResult
+    metrics: dict
+
+    @property
+    def success(self) -> bool:
+        return self.result is RunResult.SUCCEEDED
+
+
+def run_to_folder(scenario: Scenario, out_dir) -> FolderOutcome:
+    """Run in process and write metrics.json, trajectory.csv and events.jsonl into ``out_dir``.
+
+    The files have the ROS run's formats; metrics are written even when the run fails or is
+    interrupted (the rows so far are kept).
+    """
+    import json
+    from pathlib import Path
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    scenario.dump(out / "scenario.resolved.yaml")
+    try:
+        res = run_closed_loop(scenario)
+    except KeyboardInterrupt:
+        res = ClosedLoopResult(RunResult.INTERRUPTED, "interrupted", [], [])
+        res.metrics = summarise(scenario, res, 0.0)
+    n, m = scenario.n, scenario.m
+    header = ["t"] + [f"x{i + 1}" for i in range(n)] + [f"u{i + 1}" for i in range(m)] + ["observed", "tile", "mode"]
+    lines = [",".join(header)]
+    for r in res.rows:
+        cells = [repr(r.t_ns * 1e-9)] + [repr(float(v)) for v in r.x] + [repr(float(v)) for v in r.u]
+        cells += ["1" if r.observed else "0", "" if r.tile is None else str(r.tile), r.mode]
+        lines.append(",".join(cells))
+    (out / "trajectory.csv").write_text("\n".join(lines) + "\n")
+    with open(out / "events.jsonl", "w") as f:
+        for e in res.events:
+            f.write(json.dumps(e, default=float) + "\n")
+    metrics = dict(res.metrics)
+    metrics["mode_of_run"] = "in_process"
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=float))
+    return FolderOutcome(res.result, metrics)

@@ -49,3 +49,19 @@ def test_same_scenario_twice_is_identical():
     for ra, rb in zip(a.rows, b.rows):
         assert ra.t_ns == rb.t_ns and ra.mode == rb.mode and ra.tile == rb.tile
         assert np.array_equal(ra.x, rb.x) and np.array_equal(ra.u, rb.u)
+
+
+def test_in_process_cli_run_writes_its_files_even_when_it_fails(tmp_path):
+    from blind_planner.cli import main
+
+    out = tmp_path / "short"
+    code = main(["run", "--scenario", "config/ci_small.yaml", "--set", "sim.max_sim_time=0.3", "--out", str(out),
+                 "--in-process", "--no-progress"])
+    assert code == 1
+    import csv
+    import json
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["success"] is False and metrics["result"] == "timeout"
+    rows = list(csv.DictReader(open(out / "trajectory.csv")))
+    assert len(rows) == 7 and rows[0]["mode"] == "IDENTIFY"
+    assert (out / "events.jsonl").read_text().count("tile_entry") >= 1

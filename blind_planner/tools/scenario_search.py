@@ -41,6 +41,7 @@ from ..planner_core import PlannerCore
 
 BASE = Path(__file__).resolve().parents[2] / "config" / "case_study.yaml"
 LAMBDAS = (1.0, 300.0)
+FACETS = ("-x1", "+x1", "-x2", "+x2")
 
 
 @dataclass
@@ -127,6 +128,28 @@ def _route_rows(abstraction, route, policy, lam: float, d_obs) -> list[dict]:
     return rows
 
 
+def route_table(abstraction, policy) -> list[str]:
+    """One line per step of the nominal route: tile centre/size, blind flag, action, label, cost."""
+    lines = []
+    for tid in policy.route:
+        info = abstraction.tiles[tid]
+        c, size = info.box.center, info.box.size
+        head = f"  {tid:4d} ({c[0]:5.1f},{c[1]:5.1f}) {size[0]:.0f}x{size[1]:.0f} {'B' if info.blind else 'O'}"
+        head += f"{'i' if info.model is not None else ' '}"
+        if tid not in policy.actions:
+            lines.append(head + "  goal")
+            continue
+        facet, succ = policy.actions[tid]
+        if info.blind:
+            b = next(a for a in info.blind_actions if a.facet == facet)
+            outs = ", ".join(f"{d}:{p:.3f}" for d, p in sorted(b.outcomes.items(), key=lambda kv: -kv[1]))
+            lines.append(head + f"  {FACETS[facet]} -> {succ}  T={b.time_bound:.3f}  outcomes {outs}")
+        else:
+            a = next(a for a in info.observed_actions if a.facet == facet and a.successor == succ)
+            lines.append(head + f"  {FACETS[facet]} -> {succ}  {a.label} cost={a.cost:.3f}  V={policy.values[tid]:.2f}")
+    return lines
+
+
 def screen(cand: Candidate, mode: str = "approach", radius: float = 1.5, n_samples: int = 1000,
            lambdas=LAMBDAS, verbose: bool = False) -> dict:
     """Planning-only screen of one candidate (see the module docstring)."""
@@ -150,6 +173,8 @@ def screen(cand: Candidate, mode: str = "approach", radius: float = 1.5, n_sampl
            "build_s": round(build_s, 1), "lambda": {}}
     avoid = PlannerCore(scenario, 1.0).step(0, point, _without_blind(abstraction), True)
     out["avoid_value"] = None if avoid.policy is None else round(avoid.policy.values[avoid.policy.start_tile], 3)
+    if verbose and avoid.policy is not None:
+        print("avoid route:\n" + "\n".join(route_table(abstraction, avoid.policy)))
     for lam in lambdas:
         planner = PlannerCore(scenario, lam)
         res = planner.step(0, point, abstraction, True)
@@ -161,10 +186,10 @@ def screen(cand: Candidate, mode: str = "approach", radius: float = 1.5, n_sampl
         out["lambda"][lam] = {"value": round(pol.values[pol.start_tile], 3), "route_len": len(pol.route),
                               "blind_on_route": len(blind_on_route),
                               "blind_steps": _route_rows(abstraction, pol.route, pol, lam, d_obs)}
+        if verbose:
+            print(f"lambda {lam:g} route:\n" + "\n".join(route_table(abstraction, pol)))
     l1, l2 = (out["lambda"][lam] for lam in (lambdas[0], lambdas[-1]))
     out["flip"] = bool(l1.get("blind_on_route") and l2.get("blind_on_route") == 0)
-    if verbose:
-        print(json.dumps(out, indent=1, default=str))
     return out
 
 
@@ -175,17 +200,16 @@ def _row(r: dict) -> str:
             return f"{'none':>8} {'-':>3}"
         return f"{v['value']:8.1f} {v['blind_on_route']:3d}"
     av = "-" if r["avoid_value"] is None else f"{r['avoid_value']:.1f}"
-    return (f"{r['name']:<22} {r['mode']:<8} {r['radius']:4.1f} {r['identified']:4d} {r['blind_tiles']:3d} "
+    return (f"{r['name']:<26} {r['mode']:<8} {r['radius']:4.1f} {r['identified']:4d} {r['blind_tiles']:3d} "
             f"{r['blind_actions']:4d} {r['build_s']:6.1f}  {cell(LAMBDAS[0])}  {cell(LAMBDAS[-1])}  {av:>8}  "
             f"{'FLIP' if r['flip'] else ''}")
 
 
-HEADER = (f"{'candidate':<22} {'mode':<8} {'rad':>4} {'idn':>4} {'nb':>3} {'nba':>4} {'build':>6}  "
+HEADER = (f"{'candidate':<26} {'mode':<8} {'rad':>4} {'idn':>4} {'nb':>3} {'nba':>4} {'build':>6}  "
           f"{'V(l=1)':>8} {'nb1':>3}  {'V(l=300)':>8} {'nb3':>3}  {'V(avoid)':>8}")
 
 
 # ---------------------------------------------------------------------------------------- survey
-FACETS = ("-x1", "+x1", "-x2", "+x2")
 
 
 def blind_action_survey(centers, dists, n_samples: int = 1000, h: float = 1.0, base: Path = BASE) -> list[dict]:
@@ -263,16 +287,28 @@ def confirm(cands: list[Candidate], n_samples: int | None = None, jobs: int = 2,
 
 
 # ---------------------------------------------------------------------------------------- candidates
+def _west(row: float, x0: float, w: int, above: int, below: int, sx: float = 6.0, tx: float = -1.5) -> Candidate:
+    """Move -x1 along ``row`` from ``sx`` to ``tx`` through a blind box ``w`` tiles wide whose west
+    edge is ``x0`` and which reaches ``above`` / ``below`` tiles beyond the row's tile; the robot
+    decides just east of the box."""
+    r0 = float(np.floor(row))
+    box = [[x0, x0 + w], [r0 - below, r0 + 1 + above]]
+    name = f"W r{row:g} x{x0:g} w{w} a{above} b{below} t{tx:g}"
+    return Candidate(name, [sx, row], [tx, row], [box], [x0 + w + 0.5, row])
+
+
 def candidates(quick: bool = False) -> list[Candidate]:
-    """Blind boxes several tiles across, on a route that moves with the drift (-x2 / -x1)."""
-    out = []
+    """Blind boxes on a -x1 route with blind tiles above and below the route's row: -x1 blind moves
+    two or more tiles from the last identified tile leak a few % into the +-x2 neighbours (blind,
+    so lambda * d_obs applies); going around needs slow or unexplored +x2 moves."""
     if quick:
-        return [Candidate("col3x3", [0.5, 5.5], [0.5, -5.5], [[[-1, 2], [-1, 2]]], [0.5, 2.5])]
-    for w in (3, 4):
-        for h in (2, 3, 4):
-            x0 = -1 if w == 3 else -2
-            out.append(Candidate(f"down_w{w}h{h}", [0.5, 5.5], [0.5, -5.5], [[[x0, x0 + w], [-1, -1 + h]]],
-                                 [0.5, -1 + h + 0.5]))
+        return [_west(0.5, 1.0, 2, 1, 1)]
+    out = []
+    for row in (0.5, 1.5):
+        for w in (2, 3):
+            for above in (1, 2):
+                for below in (1, 2, 3):
+                    out.append(_west(row, 1.0, w, above, below))
     return out
 
 
@@ -286,6 +322,7 @@ def main(argv=None) -> int:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--verbose", action="store_true")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--part", default="0/1", help="i/N: screen every N-th candidate starting at i")
     ap.add_argument("--survey", action="store_true", help="blind-action risk over a grid of tile centres")
     args = ap.parse_args(argv)
     if args.survey:
@@ -297,7 +334,8 @@ def main(argv=None) -> int:
     n = args.samples or (1000 if args.quick else 2000)
     rows = []
     print(HEADER, flush=True)
-    for cand in candidates(args.quick):
+    i, n_parts = (int(v) for v in args.part.split("/"))
+    for cand in candidates(args.quick)[i::n_parts]:
         r = screen(cand, args.ident, args.radius, n, verbose=args.verbose)
         rows.append(r)
         print(_row(r), flush=True)
