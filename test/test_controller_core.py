@@ -1,0 +1,95 @@
+"""ControllerCore modes on an oracle abstraction (true linearisations stand in for identification)."""
+
+import numpy as np
+import pytest
+
+from blind_planner.abstraction_builder import AbstractionBuilder
+from blind_planner.config import Scenario
+from blind_planner.controller_core import ControllerCore, Mode
+from blind_planner.dynamics import true_affine_linearisation
+from blind_planner.geometry import interpolate_vertex_values
+from blind_planner.planner_core import PlannerCore
+
+DT_NS = 50_000_000
+
+
+@pytest.fixture(scope="module")
+def world():
+    s = Scenario.load("config/ci_small.yaml", ["risk.n_samples=500"])
+    b = AbstractionBuilder(s)
+    dyn = s.dynamics()
+    for tid in b.partition.tile_ids():
+        if not b.partition.is_blind(tid):
+            b.add_identified(tid, true_affine_linearisation(dyn, b.partition.box(tid).center))
+    a = b.build(0)
+    policy = PlannerCore(s).step(0, s.start, a, True).policy
+    return s, a, policy
+
+
+def test_identify_plays_the_excitation(world):
+    s, a, p = world
+    out = ControllerCore(s).step(0, s.start, a, p, np.array([1.0, -2.0]))
+    assert out.mode is Mode.IDENTIFY and np.array_equal(out.u, [1.0, -2.0])
+
+
+def test_reach_interpolates_the_certified_vertex_controls(world):
+    s, a, p = world
+    x = np.array(s.start)
+    tile = a.locate(x)
+    facet, succ = p.actions[tile]
+    action = next(o for o in a.tiles[tile].observed_actions if o.facet == facet and o.successor == succ)
+    out = ControllerCore(s).step(0, x, a, p, None)
+    assert out.mode is Mode.REACH and out.tile == tile
+    assert np.allclose(out.u, interpolate_vertex_values(a.tiles[tile].box, action.vertex_controls, x))
+    # Under the tile's model the velocity points out through the chosen facet.
+    normal = a.tiles[tile].box.normals[facet]
+    assert normal @ a.tiles[tile].model.velocity(x, out.u) > 0
+
+
+def test_final_approach_then_done(world):
+    s, a, p = world
+    core = ControllerCore(s)
+    near = np.array(s.target) + np.array([0.3, 0.1])
+    out = core.step(0, near, a, p, None)
+    assert out.mode is Mode.FINAL_APPROACH
+    model = a.tiles[a.locate(near)].model
+    v = model.velocity(near, out.u)
+    assert v @ (np.array(s.target) - near) > 0              # heads for the target
+    done = core.step(DT_NS, np.array(s.target) + 0.05, a, p, None)
+    assert done.mode is Mode.DONE
+    assert np.linalg.norm(model.velocity(np.array(s.target) + 0.05, done.u)) < 0.05   # holds position
+
+
+def test_blind_open_loop_schedule_and_events(world):
+    s, a, p = world
+    core = ControllerCore(s)
+    # Walk the nominal route until the tile just before the blind region.
+    route = p.route
+    first_blind = next(i for i, t in enumerate(route) if a.tiles[t].blind)
+    last_obs = route[first_blind - 1]
+    facet, _ = p.actions[last_obs]
+    box = a.tiles[last_obs].box
+    x = box.facet_center(facet) + 0.02 * (box.center - box.facet_center(facet))   # about to cross
+    core.step(0, x, a, p, None)
+    blind = core.step(DT_NS, None, a, p, None)
+    assert blind.mode is Mode.BLIND_OPEN_LOOP and blind.tile_blind
+    assert any(e["event"] == "sight_lost" for e in blind.events)
+    assert core.schedule is not None and core.schedule.n_steps >= 1
+    assert np.array_equal(blind.u, core.schedule.inputs[0])
+    expected = core.expected_exit_tile
+    assert expected is not None and not a.tiles[expected].blind
+    # Sight regained in another observed tile than the expected one: an unintended transition.
+    other = next(t for t in a.observed_tiles() if t != expected)
+    back = core.step(2 * DT_NS, a.tiles[other].box.center, a, p, None)
+    assert any(e["event"] == "unintended_transition" and e["expected_tile"] == expected for e in back.events)
+    assert any(e["event"] == "sight_regained" for e in back.events)
+
+
+def test_watchdog_fires_when_blind_too_long(world):
+    s, a, p = world
+    core = ControllerCore(Scenario.from_dict(s.data, ["control.blind_watchdog_s=0.2"]))
+    core.step(0, np.array(s.start), a, p, None)
+    events = []
+    for k in range(1, 8):
+        events += core.step(k * DT_NS, None, a, p, None).events
+    assert any(e["event"] == "blind_too_long" for e in events)
