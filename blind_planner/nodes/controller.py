@@ -14,11 +14,10 @@ from geometry_msgs.msg import PoseStamped, TwistStamped
 from rclpy.node import Node
 from std_msgs.msg import String
 
-from msg_adapters import decode_json, encode_json, input_to_twist, pose_to_state
+from msg_adapters import encode_json, input_to_twist
 
-from ..abstraction import Abstraction, Policy
+from ..abstraction import Policy
 from ..controller_core import ControllerCore
-from ..errors import MessageError
 from .common import (
     ABSTRACTION,
     CMD_VEL,
@@ -28,88 +27,53 @@ from .common import (
     PLANNER_TICK,
     POLICY,
     POSE,
-    STATUS,
-    STATUS_QOS,
     STEP_QOS,
-    load_scenario_parameter,
     run_node,
 )
-from .lockstep import RepeatCache, StampBuffer
+from .lockstep import StampBuffer, StepNode
 
 NODE_NAME = "controller"
 
 
-class Controller(Node):
+class Controller(StepNode, Node):
     def __init__(self) -> None:
         super().__init__(NODE_NAME)
-        self.scenario = load_scenario_parameter(self)
+        self.init_step_node()
         self.core = ControllerCore(self.scenario)
-        self.dt_ns = int(round(1e9 / float(self.scenario["control.rate_hz"])))
-        self.n, self.m = self.scenario.n, self.scenario.m
-        self.ident_ticks, self.plan_ticks, self.poses = StampBuffer(), StampBuffer(), StampBuffer()
-        self.abstractions: dict[int, Abstraction] = {}
+        self.ident_ticks, self.plan_ticks = StampBuffer(), StampBuffer()
         self.policies: dict[int, Policy] = {}
-        self.next_stamp = 0
-        self.repeats = RepeatCache()
         self.cmd_pub = self.create_publisher(TwistStamped, CMD_VEL, STEP_QOS)
         self.state_pub = self.create_publisher(String, CONTROLLER_STATE, STEP_QOS)
-        self.status_pub = self.create_publisher(String, STATUS, STATUS_QOS)
         self.create_subscription(String, IDENTIFICATION_TICK, self._on_ident_tick, STEP_QOS)
         self.create_subscription(String, PLANNER_TICK, self._on_plan_tick, STEP_QOS)
-        self.create_subscription(PoseStamped, POSE, self._on_pose, STEP_QOS)
-        self.create_subscription(String, ABSTRACTION, self._on_abstraction, LATCHED_QOS)
+        self.create_subscription(PoseStamped, POSE, self.on_pose, STEP_QOS)
+        self.create_subscription(String, ABSTRACTION, self.on_abstraction, LATCHED_QOS)
         self.create_subscription(String, POLICY, self._on_policy, LATCHED_QOS)
 
-    def _decode(self, msg: String, schema: str, topic: str) -> dict | None:
-        try:
-            return decode_json(msg, schema, topic)
-        except MessageError as exc:
-            self.get_logger().error(f"dropped a bad message: {exc}")
-            return None
-
     def _on_ident_tick(self, msg: String) -> None:
-        d = self._decode(msg, "blind_planner/tick", IDENTIFICATION_TICK)
+        d = self.decode_tick(msg, IDENTIFICATION_TICK, ("observed", "abstraction_version", "excitation_u"))
         if d is not None and int(d["stamp_ns"]) >= self.next_stamp:
             self.ident_ticks.put(int(d["stamp_ns"]), d)
             self._advance()
 
     def _on_plan_tick(self, msg: String) -> None:
-        d = self._decode(msg, "blind_planner/tick", PLANNER_TICK)
-        if d is None:
+        d = self.decode_tick(msg, PLANNER_TICK, ("policy_version",))
+        if d is None or self.resend(int(d["stamp_ns"]), self.cmd_pub):
             return
-        stamp = int(d["stamp_ns"])
-        if stamp < self.next_stamp:
-            for m in self.repeats.get(stamp) or []:
-                self.cmd_pub.publish(m)
-            return
-        self.plan_ticks.put(stamp, d)
+        self.plan_ticks.put(int(d["stamp_ns"]), d)
         self._advance()
 
-    def _on_pose(self, msg: PoseStamped) -> None:
-        try:
-            x, stamp = pose_to_state(msg, self.n, topic=POSE)
-        except MessageError as exc:
-            self.get_logger().error(f"dropped a bad pose: {exc}")
-            return
-        if stamp >= self.next_stamp:
-            self.poses.put(stamp, x)
-            self._advance()
-
-    def _on_abstraction(self, msg: String) -> None:
-        d = self._decode(msg, "blind_planner/abstraction", ABSTRACTION)
-        if d is not None:
-            a = Abstraction.from_dict(d)
-            self.abstractions = {v: x for v, x in self.abstractions.items() if v >= a.version - 2}
-            self.abstractions[a.version] = a
-            self._advance()
-
     def _on_policy(self, msg: String) -> None:
-        d = self._decode(msg, "blind_planner/policy", POLICY)
-        if d is not None:
+        d = self.decode(msg, "blind_planner/policy", POLICY)
+        if d is None:
+            return
+        try:
             p = Policy.from_dict(d)
-            self.policies = {v: x for v, x in self.policies.items() if v >= p.version - 2}
-            self.policies[p.version] = p
-            self._advance()
+        except (KeyError, TypeError, ValueError) as exc:
+            self.get_logger().error(f"dropped a malformed policy: {exc!r}")
+            return
+        self.keep_version(self.policies, p.version, p)
+        self._advance()
 
     def _advance(self) -> None:
         while self.next_stamp in self.plan_ticks and self.next_stamp in self.ident_ticks:
@@ -134,8 +98,7 @@ class Controller(Node):
                 "tile": out.tile, "tile_blind": bool(out.tile_blind)}))
             for e in out.events:
                 level = "error" if e["event"] == "blind_too_long" else "ok"
-                self.status_pub.publish(encode_json("blind_planner/status", {
-                    "node": NODE_NAME, "level": level, "stamp_ns": stamp, "mode": out.mode.value, **e}))
+                self.publish_status(level, stamp_ns=stamp, mode=out.mode.value, **e)
             self.next_stamp = stamp + self.dt_ns
             for buf in (self.ident_ticks, self.plan_ticks, self.poses):
                 buf.prune_before(self.next_stamp)

@@ -14,7 +14,7 @@ from geometry_msgs.msg import PoseStamped, TwistStamped
 from rclpy.node import Node
 from std_msgs.msg import String
 
-from msg_adapters import decode_json, encode_json, pose_to_state, twist_to_input
+from msg_adapters import encode_json, twist_to_input
 
 from ..errors import MessageError
 from ..identification_core import IdentificationCore
@@ -25,63 +25,38 @@ from .common import (
     IDENTIFICATION_TICK,
     LATCHED_QOS,
     POSE,
-    STATUS,
-    STATUS_QOS,
     STEP_QOS,
-    load_scenario_parameter,
     run_node,
 )
-from .lockstep import RepeatCache, StampBuffer
+from .lockstep import StampBuffer, StepNode
 
 NODE_NAME = "identification"
 
 
-class Identification(Node):
+class Identification(StepNode, Node):
     def __init__(self) -> None:
         super().__init__(NODE_NAME)
-        self.scenario = load_scenario_parameter(self)
+        self.init_step_node()
         self.declare_parameter("lockstep", bool(self.scenario["sim.lockstep"]) and
                                float(self.scenario["sim.real_time_factor"]) == 0.0)
         self.lockstep = bool(self.get_parameter("lockstep").value)
         self.core = IdentificationCore(self.scenario)
-        self.dt_ns = int(round(1e9 / float(self.scenario["control.rate_hz"])))
-        self.n, self.m = self.scenario.n, self.scenario.m
-        self.ticks, self.poses, self.cmds = StampBuffer(), StampBuffer(), StampBuffer()
-        self.next_stamp = 0
-        self.repeats = RepeatCache()
+        self.ticks, self.cmds = StampBuffer(), StampBuffer()
         self.abstraction_pub = self.create_publisher(String, ABSTRACTION, LATCHED_QOS)
         self.tick_pub = self.create_publisher(String, IDENTIFICATION_TICK, STEP_QOS)
-        self.status_pub = self.create_publisher(String, STATUS, STATUS_QOS)
         self.create_subscription(String, GATE_TICK, self._on_tick, STEP_QOS)
-        self.create_subscription(PoseStamped, POSE, self._on_pose, STEP_QOS)
+        self.create_subscription(PoseStamped, POSE, self.on_pose, STEP_QOS)
         self.create_subscription(TwistStamped, CMD_VEL, self._on_cmd, STEP_QOS)
         self.get_logger().info(f"{len(self.core.builder.partition)} tiles, "
                                f"{len(self.core.builder.partition.blind_ids())} blind; lockstep={self.lockstep}")
 
     # -- inputs ---------------------------------------------------------------------------------
     def _on_tick(self, msg: String) -> None:
-        try:
-            tick = decode_json(msg, "blind_planner/tick", GATE_TICK)
-            stamp = int(tick["stamp_ns"])
-        except (MessageError, KeyError, TypeError, ValueError) as exc:
-            self.get_logger().error(f"dropped a bad gate tick: {exc}")
+        tick = self.decode_tick(msg, GATE_TICK, ("observed",))
+        if tick is None or self.resend(int(tick["stamp_ns"]), self.tick_pub):
             return
-        if stamp < self.next_stamp:
-            for m in self.repeats.get(stamp) or []:
-                self.tick_pub.publish(m)
-            return
-        self.ticks.put(stamp, bool(tick["observed"]))
+        self.ticks.put(int(tick["stamp_ns"]), bool(tick["observed"]))
         self._advance()
-
-    def _on_pose(self, msg: PoseStamped) -> None:
-        try:
-            x, stamp = pose_to_state(msg, self.n, topic=POSE)
-        except MessageError as exc:
-            self.get_logger().error(f"dropped a bad pose: {exc}")
-            return
-        if stamp >= self.next_stamp:
-            self.poses.put(stamp, x)
-            self._advance()
 
     def _on_cmd(self, msg: TwistStamped) -> None:
         try:
@@ -121,8 +96,7 @@ class Identification(Node):
             self.repeats.put(stamp, messages)
             for e in out.events:
                 if e.get("event") in ("tile_identified", "abstraction"):
-                    self.status_pub.publish(encode_json("blind_planner/status", {
-                        "node": NODE_NAME, "level": "ok", "stamp_ns": stamp, **e}))
+                    self.publish_status("ok", stamp_ns=stamp, **e)
             self.next_stamp = stamp + self.dt_ns
             self.ticks.prune_before(self.next_stamp)
             self.poses.prune_before(self.next_stamp)

@@ -55,3 +55,108 @@ class RepeatCache:
 
     def get(self, stamp_ns: int) -> list | None:
         return self._data.get(stamp_ns)
+
+
+class StepNode:
+    """Mixin for the nodes that process lockstep steps in stamp order (identification, planner,
+    controller): scenario, step period, pose and abstraction buffers, and tolerant decoding.
+
+    Subclasses (which also derive from ``rclpy.node.Node``) call :meth:`init_step_node` from
+    ``__init__`` and implement ``_advance()``, which processes every step whose inputs are complete.
+    """
+
+    #: How many older versions of a latched document are kept (lockstep needs at most one).
+    KEEP_VERSIONS = 2
+
+    def init_step_node(self) -> None:
+        from std_msgs.msg import String
+
+        from .common import STATUS, STATUS_QOS, load_scenario_parameter
+
+        self.scenario = load_scenario_parameter(self)
+        self.dt_ns = int(round(1e9 / float(self.scenario["control.rate_hz"])))
+        self.n, self.m = self.scenario.n, self.scenario.m
+        self.poses = StampBuffer()
+        self.abstractions: dict = {}
+        self.next_stamp = 0
+        self.repeats = RepeatCache()
+        self.status_pub = self.create_publisher(String, STATUS, STATUS_QOS)
+
+    def decode(self, msg, schema: str, topic: str) -> dict | None:
+        """Decode a JSON document; log and drop it (None) when it is invalid."""
+        from msg_adapters import decode_json
+
+        from ..errors import MessageError
+
+        try:
+            return decode_json(msg, schema, topic)
+        except MessageError as exc:
+            self.get_logger().error(f"dropped a bad message: {exc}")
+            return None
+
+    def decode_tick(self, msg, topic: str, required: tuple = ()) -> dict | None:
+        """Decode a lockstep tick; None (logged) unless it has an integer ``stamp_ns`` >= 0 and the
+        ``required`` keys."""
+        d = self.decode(msg, "blind_planner/tick", topic)
+        if d is None:
+            return None
+        stamp = d.get("stamp_ns")
+        missing = [k for k in required if k not in d]
+        if not isinstance(stamp, int) or isinstance(stamp, bool) or stamp < 0 or missing:
+            self.get_logger().error(f"[{topic}] dropped a tick without a valid stamp_ns or with missing keys "
+                                    f"{missing}: {d!r}")
+            return None
+        return d
+
+    def publish_status(self, level: str, **fields) -> None:
+        from msg_adapters import encode_json
+
+        self.status_pub.publish(encode_json("blind_planner/status", {"node": self.get_name(), "level": level,
+                                                                     **fields}))
+
+    def keep_version(self, store: dict, version: int, value) -> None:
+        """Store a versioned document, forgetting versions older than KEEP_VERSIONS behind it."""
+        for v in [v for v in store if v < version - self.KEEP_VERSIONS]:
+            del store[v]
+        store[version] = value
+
+    def on_pose(self, msg) -> None:
+        from msg_adapters import pose_to_state
+
+        from ..errors import MessageError
+        from .common import POSE
+
+        try:
+            x, stamp = pose_to_state(msg, self.n, topic=POSE)
+        except MessageError as exc:
+            self.get_logger().error(f"dropped a bad pose: {exc}")
+            return
+        if stamp >= self.next_stamp:
+            self.poses.put(stamp, x)
+            self._advance()
+
+    def on_abstraction(self, msg) -> None:
+        from ..abstraction import Abstraction
+        from .common import ABSTRACTION
+
+        d = self.decode(msg, "blind_planner/abstraction", ABSTRACTION)
+        if d is None:
+            return
+        try:
+            a = Abstraction.from_dict(d)
+        except (KeyError, TypeError, ValueError) as exc:
+            self.get_logger().error(f"dropped a malformed abstraction: {exc!r}")
+            return
+        self.keep_version(self.abstractions, a.version, a)
+        self._advance()
+
+    def resend(self, stamp: int, publisher) -> bool:
+        """Re-send the cached outputs of an already processed step; True if ``stamp`` is old."""
+        if stamp >= self.next_stamp:
+            return False
+        for m in self.repeats.get(stamp) or []:
+            publisher.publish(m)
+        return True
+
+    def _advance(self) -> None:  # pragma: no cover - abstract
+        raise NotImplementedError

@@ -17,10 +17,9 @@ from rclpy.node import Node
 from std_msgs.msg import String
 from visualization_msgs.msg import MarkerArray
 
-from msg_adapters import decode_json, encode_json, pose_to_state, route_to_path
+from msg_adapters import encode_json, pose_to_state, route_to_path
 from msg_adapters.markers import abstraction_markers
 
-from ..abstraction import Abstraction
 from ..errors import MessageError
 from ..planner_core import PlannerCore
 from .common import (
@@ -33,92 +32,53 @@ from .common import (
     PLANNER_TICK,
     POLICY,
     POSE,
-    STATUS,
-    STATUS_QOS,
     STEP_QOS,
-    load_scenario_parameter,
     run_node,
 )
-from .lockstep import RepeatCache, StampBuffer
+from .lockstep import StampBuffer, StepNode
 
 NODE_NAME = "ssp_planner"
 
 
-class SspPlanner(Node):
+class SspPlanner(StepNode, Node):
     def __init__(self) -> None:
         super().__init__(NODE_NAME)
-        self.scenario = load_scenario_parameter(self)
+        self.init_step_node()
         self.declare_parameter("lambda", float(self.scenario["risk.lambda"]))
         lam = float(self.get_parameter("lambda").value)
         self.core = PlannerCore(self.scenario, lam=lam)
-        self.dt_ns = int(round(1e9 / float(self.scenario["control.rate_hz"])))
-        self.n = self.scenario.n
-        self.ticks, self.poses = StampBuffer(), StampBuffer()
-        self.abstractions: dict[int, Abstraction] = {}
+        self.ticks = StampBuffer()
         self.last_used_abstraction = 0
-        self.next_stamp = 0
-        self.repeats = RepeatCache()
         self.policy_pub = self.create_publisher(String, POLICY, LATCHED_QOS)
         self.plan_pub = self.create_publisher(Path, PLAN, LATCHED_QOS)
         self.marker_pub = self.create_publisher(MarkerArray, MARKERS, LATCHED_QOS)
         self.tick_pub = self.create_publisher(String, PLANNER_TICK, STEP_QOS)
-        self.status_pub = self.create_publisher(String, STATUS, STATUS_QOS)
         self.create_subscription(String, IDENTIFICATION_TICK, self._on_tick, STEP_QOS)
-        self.create_subscription(PoseStamped, POSE, self._on_pose, STEP_QOS)
-        self.create_subscription(String, ABSTRACTION, self._on_abstraction, LATCHED_QOS)
+        self.create_subscription(PoseStamped, POSE, self.on_pose, STEP_QOS)
+        self.create_subscription(String, ABSTRACTION, self.on_abstraction, LATCHED_QOS)
         self.create_subscription(PoseStamped, GOAL_POSE, self._on_goal, LATCHED_QOS)
         self.get_logger().info(f"lambda = {lam:g}, cost model {self.scenario['risk.cost_model']}, "
                                f"estimator {self.scenario['risk.estimator']}")
-
-    def _status(self, level: str, **fields) -> None:
-        self.status_pub.publish(encode_json("blind_planner/status", {"node": NODE_NAME, "level": level, **fields}))
 
     def _on_goal(self, msg: PoseStamped) -> None:
         try:
             goal, _ = pose_to_state(msg, self.n, topic=GOAL_POSE)
         except MessageError as exc:
             self.get_logger().error(f"rejected goal: {exc}")
-            self._status("warn", event="goal_rejected", reason=str(exc))
+            self.publish_status("warn", event="goal_rejected", reason=str(exc))
             return
         reason = self.core.set_goal(goal)
         if reason is not None:
             self.get_logger().error(f"rejected goal {goal.tolist()}: {reason}")
-            self._status("warn", event="goal_rejected", reason=reason, goal=goal.tolist())
+            self.publish_status("warn", event="goal_rejected", reason=reason, goal=goal.tolist())
         else:
             self.get_logger().info(f"goal set to {goal.tolist()}")
 
     def _on_tick(self, msg: String) -> None:
-        try:
-            d = decode_json(msg, "blind_planner/tick", IDENTIFICATION_TICK)
-        except MessageError as exc:
-            self.get_logger().error(f"dropped a bad tick: {exc}")
+        d = self.decode_tick(msg, IDENTIFICATION_TICK, ("observed", "abstraction_version"))
+        if d is None or self.resend(int(d["stamp_ns"]), self.tick_pub):
             return
-        stamp = int(d["stamp_ns"])
-        if stamp < self.next_stamp:
-            for m in self.repeats.get(stamp) or []:
-                self.tick_pub.publish(m)
-            return
-        self.ticks.put(stamp, d)
-        self._advance()
-
-    def _on_pose(self, msg: PoseStamped) -> None:
-        try:
-            x, stamp = pose_to_state(msg, self.n, topic=POSE)
-        except MessageError as exc:
-            self.get_logger().error(f"dropped a bad pose: {exc}")
-            return
-        if stamp >= self.next_stamp:
-            self.poses.put(stamp, x)
-            self._advance()
-
-    def _on_abstraction(self, msg: String) -> None:
-        try:
-            a = Abstraction.from_dict(decode_json(msg, "blind_planner/abstraction", ABSTRACTION))
-        except (MessageError, KeyError, TypeError, ValueError) as exc:
-            self.get_logger().error(f"dropped a bad abstraction: {exc}")
-            return
-        self.abstractions = {v: x for v, x in self.abstractions.items() if v >= a.version - 2}
-        self.abstractions[a.version] = a
+        self.ticks.put(int(d["stamp_ns"]), d)
         self._advance()
 
     def _advance(self) -> None:
@@ -140,7 +100,7 @@ class SspPlanner(Node):
                 self.plan_pub.publish(route_to_path(self.core.route_points(abstraction, out.policy), stamp))
                 self.marker_pub.publish(abstraction_markers(abstraction, out.policy, stamp))
             for e in out.events:
-                self._status("error" if e.get("event") == "no_policy" else "ok", stamp_ns=stamp, **e)
+                self.publish_status("error" if e.get("event") == "no_policy" else "ok", stamp_ns=stamp, **e)
             version = self.core.policy.version if self.core.policy is not None else 0
             ptick = encode_json("blind_planner/tick", {"node": NODE_NAME, "stamp_ns": stamp,
                                                        "policy_version": version})

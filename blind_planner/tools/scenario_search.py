@@ -272,6 +272,65 @@ def _closed_loop_job(args) -> dict:
     return out
 
 
+def explain_closed_loop(cand: Candidate, lam: float, n_samples: int | None = None) -> dict:
+    """One closed-loop run that records every replan (abstraction, policy), then explains the decision.
+
+    The planner class used by :func:`run_closed_loop` is swapped, in this process only, for a subclass
+    that keeps what each replan saw; nothing in the loop changes. For the first replan whose route
+    enters no blind tile after one that did (or, if the route never leaves the blind region, the last
+    replan before the robot went blind) it prints the route and re-solves the same abstraction for
+    every lambda and without blind actions, so the costs of both routes can be compared."""
+    from .. import closed_loop
+
+    records = []
+
+    class RecordingPlanner(PlannerCore):
+        def step(self, t_ns, x, abstraction, new_abstraction):
+            out = super().step(t_ns, x, abstraction, new_abstraction)
+            if out.policy is not None:
+                records.append((t_ns * 1e-9, None if x is None else np.asarray(x).tolist(), abstraction, out.policy))
+            return out
+
+    original = closed_loop.PlannerCore
+    closed_loop.PlannerCore = RecordingPlanner
+    try:
+        scenario = cand.scenario(lam, n_samples)
+        res = closed_loop.run_closed_loop(scenario)
+    finally:
+        closed_loop.PlannerCore = original
+
+    def n_blind(a, pol):
+        return sum(1 for t in pol.route if a.tiles[t].blind)
+
+    blind_t = [r.t_ns * 1e-9 for r in res.rows if not r.observed]
+    if blind_t:   # it went blind: the last replan before that
+        pick = max(i for i, r in enumerate(records) if r[0] < blind_t[0] and r[1] is not None)
+    else:         # it never did: the replan from which no planned route enters a blind tile
+        pick = len(records) - 1
+        while pick > 0 and not n_blind(records[pick - 1][2], records[pick - 1][3]):
+            pick -= 1
+    t, x, a, pol = records[pick]
+    out = {"name": cand.name, "lambda": lam, "metrics": {k: res.metrics[k] for k in (
+        "success", "traversal_time_s", "blind_time_s", "blind_tiles_entered", "unintended_transitions",
+        "wall_time_s")}, "decision_t": t, "decision_x": x, "values": {}}
+    print(f"== {cand.name} lambda={lam:g}: decision replan at t={t:.2f} s, x={np.round(x, 2).tolist()}")
+    print("\n".join(route_table(a, pol)))
+    for lam2 in LAMBDAS:
+        r2 = PlannerCore(scenario, lam2).step(0, x, a, True)
+        if r2.policy is not None:
+            out["values"][lam2] = r2.policy.values[r2.policy.start_tile]
+            print(f"  same abstraction, lambda={lam2:g}: value {out['values'][lam2]:.2f}, "
+                  f"blind tiles on route {n_blind(a, r2.policy)}")
+            if lam2 != lam:
+                print("\n".join(route_table(a, r2.policy)))
+    av = PlannerCore(scenario, 1.0).step(0, x, _without_blind(a), True)
+    if av.policy is not None:
+        out["values"]["avoid"] = av.policy.values[av.policy.start_tile]
+        print(f"  same abstraction without blind actions: value {out['values']['avoid']:.2f}")
+    print(f"  metrics {out['metrics']}", flush=True)
+    return out
+
+
 def confirm(cands: list[Candidate], n_samples: int | None = None, jobs: int = 2, lambdas=LAMBDAS) -> list[dict]:
     jobs = max(1, min(2, jobs))
     tasks = [(c, lam, n_samples) for c in cands for lam in lambdas]
@@ -300,15 +359,20 @@ def _west(row: float, x0: float, w: int, above: int, below: int, sx: float = 6.0
 def candidates(quick: bool = False) -> list[Candidate]:
     """Blind boxes on a -x1 route with blind tiles above and below the route's row: -x1 blind moves
     two or more tiles from the last identified tile leak a few % into the +-x2 neighbours (blind,
-    so lambda * d_obs applies); going around needs slow or unexplored +x2 moves."""
+    so lambda * d_obs applies); going around needs slow or unexplored +x2 moves.
+
+    Box edges sit on odd coordinates so that every facet-neighbour of a blind tile is a 1 m tile
+    from the start (the coarse 4 m grid lines are even): a neighbour refined later would leave
+    cached blind actions pointing at a retired tile id."""
     if quick:
-        return [_west(0.5, 1.0, 2, 1, 1)]
+        return [_west(1.5, 1.0, 2, 1, 4)]   # the confirmed flip (blind [1, 3] x [-3, 3])
     out = []
-    for row in (0.5, 1.5):
-        for w in (2, 3):
-            for above in (1, 2):
-                for below in (1, 2, 3):
-                    out.append(_west(row, 1.0, w, above, below))
+    for row in (0.5, 1.5, 2.5):
+        for lo, hi in ((-1, 3), (-1, 5), (1, 5), (-3, 3), (-3, 5)):
+            r0 = int(np.floor(row))
+            if not lo <= r0 - 1 or not r0 + 2 <= hi:
+                continue
+            out.append(_west(row, 1.0, 2, hi - r0 - 1, r0 - lo))
     return out
 
 
@@ -322,6 +386,8 @@ def main(argv=None) -> int:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--verbose", action="store_true")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--explain", type=float, default=None, metavar="LAMBDA",
+                    help="one recorded closed-loop run of the first candidate with this lambda, explained")
     ap.add_argument("--part", default="0/1", help="i/N: screen every N-th candidate starting at i")
     ap.add_argument("--survey", action="store_true", help="blind-action risk over a grid of tile centres")
     args = ap.parse_args(argv)
@@ -333,8 +399,11 @@ def main(argv=None) -> int:
         return 0
     n = args.samples or (1000 if args.quick else 2000)
     rows = []
-    print(HEADER, flush=True)
+    if args.explain is not None:
+        explain_closed_loop(candidates(args.quick)[0], args.explain, args.samples or 2000)
+        return 0
     i, n_parts = (int(v) for v in args.part.split("/"))
+    print(HEADER, flush=True)
     for cand in candidates(args.quick)[i::n_parts]:
         r = screen(cand, args.ident, args.radius, n, verbose=args.verbose)
         rows.append(r)

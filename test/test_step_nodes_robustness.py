@@ -1,0 +1,76 @@
+"""The identification, planner and controller nodes log and drop malformed inputs, and keep working."""
+
+import math
+
+import pytest
+from geometry_msgs.msg import PoseStamped, TwistStamped
+from node_process import node_processes, ros_harness  # noqa: F401  (pytest fixtures)
+from std_msgs.msg import String
+
+from blind_planner.config import Scenario, node_parameter_files
+from blind_planner.nodes.common import LATCHED_QOS, STEP_QOS
+from msg_adapters import encode_json, input_to_twist, state_to_pose
+
+pytestmark = pytest.mark.ros
+
+BAD_STRINGS = [
+    String(data="{not json"),
+    String(data='{"schema": "blind_planner/tick", "version": 99, "data": {}}'),
+    String(data='{"schema": "blind_planner/tick", "version": 1, "data": {"observed": true}}'),
+    String(data='{"schema": "blind_planner/tick", "version": 1, "data": {"stamp_ns": "zero"}}'),
+    String(data='{"schema": "blind_planner/abstraction", "version": 1, "data": {"tiles": 3}}'),
+]
+
+
+def _nan_pose() -> PoseStamped:
+    msg = state_to_pose([0.5, 3.0], 0)
+    msg.pose.position.x = math.nan
+    return msg
+
+
+@pytest.mark.parametrize("node, topics", [
+    ("identification", ["blind_planner/gate_tick", "pose", "cmd_vel"]),
+    ("ssp_planner", ["blind_planner/identification_tick", "pose", "blind_planner/abstraction", "goal_pose"]),
+    ("controller", ["blind_planner/identification_tick", "blind_planner/planner_tick", "pose",
+                    "blind_planner/abstraction", "blind_planner/policy"]),
+])
+def test_node_survives_malformed_messages(node, topics, node_processes, ros_harness, tmp_path):  # noqa: F811
+    params = node_parameter_files(Scenario.load("config/ci_small.yaml", ["risk.n_samples=200"]), tmp_path)
+    proc = node_processes(f"blind_planner.nodes.{node}", params[node])
+    h = ros_harness
+    pubs = {}
+    for t in topics:
+        if t in ("pose", "goal_pose"):
+            pubs[t] = h.node.create_publisher(PoseStamped, t, LATCHED_QOS if t == "goal_pose" else STEP_QOS)
+        elif t == "cmd_vel":
+            pubs[t] = h.node.create_publisher(TwistStamped, t, STEP_QOS)
+        else:
+            pubs[t] = h.node.create_publisher(String, t, LATCHED_QOS if t.endswith(("abstraction", "policy"))
+                                              else STEP_QOS)
+    assert h.spin_until(lambda: all(p.get_subscription_count() >= 1 for p in pubs.values()), 30.0)
+    h.spin_for(0.5)
+    for t, pub in pubs.items():
+        if t in ("pose", "goal_pose"):
+            pub.publish(_nan_pose())
+            bad_frame = state_to_pose([0.5, 3.0], 0, frame_id="odom")
+            pub.publish(bad_frame)
+        elif t == "cmd_vel":
+            msg = input_to_twist([1.0, 1.0], 0)
+            msg.twist.linear.x = math.inf
+            pub.publish(msg)
+        else:
+            for bad in BAD_STRINGS:
+                pub.publish(bad)
+    h.spin_for(2.0)
+    assert proc.alive(), proc.output()
+    out = proc.output()
+    assert "dropped" in out or "rejected" in out
+    # Still working: a valid gate tick + pose drives the identification node to its own tick.
+    if node == "identification":
+        ticks = h.record("blind_planner/identification_tick", String)
+        assert h.wait_matched(["blind_planner/identification_tick"], 30.0)
+        pubs["pose"].publish(state_to_pose([0.5, 3.0], 0))
+        pubs["blind_planner/gate_tick"].publish(encode_json("blind_planner/tick", {
+            "node": "observation_gate", "stamp_ns": 0, "observed": True, "dropped": False}))
+        assert h.spin_until(lambda: len(ticks) >= 1, 60.0), proc.output()
+    assert proc.alive()
