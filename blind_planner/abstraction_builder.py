@@ -46,6 +46,19 @@ from .partition import Partition, entry_facet_index
 REFRESH_RATIO = 0.5
 
 
+@dataclass(frozen=True)
+class BlindFacetSolution:
+    """The cached, neighbour-independent result for one (blind tile, exit facet)."""
+
+    time_bound: float                 # s, worst case over Theta_reach
+    model: AffineModel                # nominal model
+    vertex_inputs: np.ndarray         # (2^n, m)
+    p_facets: np.ndarray              # (2n,) exit probability per facet (estimator in use)
+    stuck: float                      # probability of no exit within the rollout's time cap
+    p_paper: np.ndarray               # (2n,) the paper's volume-ratio estimate
+    log_volume_ratio: float
+
+
 @dataclass
 class BuildStats:
     """What the last build computed (for status and benchmarks)."""
@@ -74,7 +87,7 @@ class AbstractionBuilder:
         self.partition.refine_segment(scenario.start, scenario.target, self.h_min)
         self.models: dict[int, AffineModel] = {}
         self.version = 0
-        self._blind_cache: dict[tuple[int, int], tuple[float, BlindAction | None]] = {}
+        self._blind_cache: dict[tuple[int, int], tuple[float, BlindFacetSolution | None]] = {}
         self.stats = BuildStats()
         rp = scenario["reachability"]
         self.exit_margin = float(rp["exit_margin"]) or 1e-3
@@ -248,23 +261,34 @@ class AbstractionBuilder:
             ref_id, ref_model = near
             dist = float(np.linalg.norm(ref_model.x_ref - box.center))
             cached = self._blind_cache.get((info.tile_id, k))
-            # Re-solve only when the reference got materially closer (Theta's radii halved).
+            # Re-solve only when the reference got materially closer (Theta's radii halved). The
+            # cache holds per-facet results; successor tiles are looked up afresh every build, so
+            # a neighbour split by a later refinement is never referred to by a stale id.
             if cached is not None and dist > REFRESH_RATIO * cached[0] - 1e-9:
-                action = cached[1]
+                solved = cached[1]
                 stats.blind_cached += 1
             else:
                 theta = predicted_model_set(ref_model, box.center, self.L_df, self.L_g)
-                action = self._solve_blind_action(info.tile_id, box, k, nbrs[0].tile_id, theta)
-                self._blind_cache[(info.tile_id, k)] = (dist, action)
+                solved = self._solve_blind_facet(info.tile_id, box, k, theta)
+                self._blind_cache[(info.tile_id, k)] = (dist, solved)
                 stats.blind_solved += 1
-            if action is None:
+            if solved is None:
                 labels.append(EXCLUDED)
                 continue
             labels.append(CERTIFIED)
-            info.blind_actions.append(action)
+            intended = max(nbrs, key=lambda nb: (self._overlap(nb), -nb.tile_id)).tile_id
+            outcomes = self._facet_outcomes(info.tile_id, solved.p_facets, solved.stuck)
+            paper = self._facet_outcomes(info.tile_id, solved.p_paper)
+            info.blind_actions.append(BlindAction(k, intended, solved.time_bound, solved.model, solved.vertex_inputs,
+                                                  outcomes, paper, solved.log_volume_ratio))
         info.facet_labels = labels
 
-    def _solve_blind_action(self, tile_id: int, box: Box, k: int, successor: int, theta: ModelSet):
+    @staticmethod
+    def _overlap(nb) -> float:
+        extent = np.asarray(nb.overlap_hi) - np.asarray(nb.overlap_lo)
+        return float(np.prod(extent[extent > 0])) if np.any(extent > 0) else 0.0
+
+    def _solve_blind_facet(self, tile_id: int, box: Box, k: int, theta: ModelSet) -> BlindFacetSolution | None:
         from . import exit_probability
         from .nominal_model import select_nominal_model, worst_case_exit_time
 
@@ -278,26 +302,31 @@ class AbstractionBuilder:
         seed = self.risk_seed + 7919 * tile_id + 31 * k
         paper = exit_probability.paper_exit_probabilities(box, sol.vertex_inputs, theta, n_samples=self.n_samples,
                                                           seed=seed)
-        paper_outcomes = self._facet_outcomes(tile_id, paper.p)
         if self.estimator == "paper":
-            outcomes = paper_outcomes
+            p_facets, stuck = paper.p, 0.0
         else:
             roll = exit_probability.tile_rollout_probabilities(box, k, sol, theta, self.dt,
                                                                n_samples=self.n_samples, seed=seed,
                                                                robust=self.robust_schedule, input_box=self.input_box)
-            outcomes = self._facet_outcomes(tile_id, roll.p, stuck=roll.stuck)
-        return BlindAction(k, successor, float(T), sol.model, sol.vertex_inputs, outcomes, paper_outcomes,
-                           float(sol.log_volume_ratio))
+            p_facets, stuck = roll.p, roll.stuck
+        return BlindFacetSolution(float(T), sol.model, sol.vertex_inputs, np.asarray(p_facets, dtype=float),
+                                  float(stuck), np.asarray(paper.p, dtype=float), float(sol.log_volume_ratio))
 
     def _facet_outcomes(self, tile_id: int, p_facets, stuck: float = 0.0) -> dict:
-        """Facet probabilities -> successor tiles; boundary facets -> FAILURE; 'stuck' -> stay."""
+        """Facet probabilities -> successor tiles (split by shared area when a facet faces several);
+        boundary facets -> FAILURE; 'stuck' (no exit within the time cap) -> stay in the tile."""
         out: dict = {}
         for k, pk in enumerate(np.asarray(p_facets, dtype=float)):
             if pk <= 0:
                 continue
             nbrs = self.partition.neighbors(tile_id, k)
-            dest = FAILURE if not nbrs else nbrs[0].tile_id
-            out[dest] = out.get(dest, 0.0) + float(pk)
+            if not nbrs:
+                out[FAILURE] = out.get(FAILURE, 0.0) + float(pk)
+                continue
+            areas = np.array([self._overlap(nb) for nb in nbrs])
+            weights = areas / areas.sum() if areas.sum() > 0 else np.full(len(nbrs), 1.0 / len(nbrs))
+            for nb, w in zip(nbrs, weights):
+                out[nb.tile_id] = out.get(nb.tile_id, 0.0) + float(pk) * float(w)
         if stuck > 0:
             out[tile_id] = out.get(tile_id, 0.0) + float(stuck)
         total = sum(out.values())

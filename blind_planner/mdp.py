@@ -71,9 +71,9 @@ class MDP:
             ([0], np.cumsum(np.bincount(self._choice_state, minlength=self._n_states)))
         ).astype(np.int64)
         self._expected = np.asarray(
-            sp.csr_matrix(
-                (self._P.data * self._Cm.data, self._P.indices, self._P.indptr), shape=self._P.shape
-            ).sum(axis=1)
+            sp.csr_matrix((self._P.data * self._Cm.data, self._P.indices, self._P.indptr), shape=self._P.shape).sum(
+                axis=1
+            )
         ).ravel()
         for arr in (self._choice_state, self._state_ptr, self._expected):
             arr.setflags(write=False)
@@ -157,14 +157,12 @@ class MDP:
         if actions is not None and len(actions) != C:
             raise ShapeError(f"actions has length {len(actions)}, expected {C} (one per choice)")
         if (C and not np.issubdtype(cs.dtype, np.integer)) or (E and not np.issubdtype(succ.dtype, np.integer)):
-            raise InvalidModelError(
-                f"choice_state ({cs.dtype}) and successors ({succ.dtype}) must be integer arrays"
-            )
+            raise InvalidModelError(f"choice_state ({cs.dtype}) and successors ({succ.dtype}) must be integer arrays")
         cs = cs.astype(np.int64)
         succ = succ.astype(np.int64)
 
         def label(k: int) -> str:
-            a = actions[k] if actions is not None else k - int(np.searchsorted(cs, cs[k]))
+            a = actions[k] if actions is not None else int(np.count_nonzero(cs[:k] == cs[k]))
             return f"state {int(cs[k])}, action {a!r}"
 
         bad = np.flatnonzero((cs < 0) | (cs >= S))
@@ -183,14 +181,15 @@ class MDP:
                 e = int(bad[0])
                 k = int(entry_choice[e])
                 raise InvalidModelError(
-                    f"{label(k)}: {what} (successor {int(succ[e])}, probability {prob[e]!r}, cost {cost[e]!r})"
+                    f"{label(k)}: {what} (successor {int(succ[e])}, "
+                    f"probability {float(prob[e])!r}, cost {float(cost[e])!r})"
                 )
         sums = np.bincount(entry_choice, weights=prob, minlength=C)
         bad = np.flatnonzero(np.abs(sums - 1.0) > PROBABILITY_SUM_TOL)
         if bad.size:
             k = int(bad[0])
             raise InvalidModelError(
-                f"{label(k)}: probabilities sum to {sums[k]!r}, must be 1 within {PROBABILITY_SUM_TOL}"
+                f"{label(k)}: probabilities sum to {float(sums[k])!r}, must be 1 within {PROBABILITY_SUM_TOL}"
             )
         if actions is not None:
             seen: dict = {}

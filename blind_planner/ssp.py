@@ -10,13 +10,18 @@ Pipeline of :func:`solve_ssp`:
    reachability, Prob1E). States outside ``U`` get value ``+inf`` and policy ``-1``; choices that
    may leave ``U`` are removed, so the iteration below never touches them.
 2. Start point: if the restricted model has no cycle made only of zero-cost choices, every
-   improper policy has infinite cost (paper §II-B assumption (ii)) and iteration starts at 0.
-   Otherwise it starts from the exact value of a proper policy (an upper bound), from which value
-   iteration decreases monotonically to the optimum over proper policies.
-3. Iteration to ``tol`` in the sup-norm of the update: ``"jacobi"`` (plain synchronous value
-   iteration, as in the paper), ``"gauss_seidel"`` (in-place sweeps in blocks ordered by a Dijkstra
-   pass on expected costs from the goal) or ``"policy_iteration"`` (Howard's policy iteration with
-   sparse LU evaluation, finished with value-iteration sweeps to ``tol``).
+   improper policy has infinite cost (paper §II-B assumption (ii)) and value iteration converges
+   from any start: 0 (Jacobi) or the Dijkstra lower bound (Gauss-Seidel). Otherwise (assumption
+   (ii) fails) it starts from the exact value of a proper policy, an upper bound, from which value
+   iteration decreases to the optimum over proper policies (from below it would stop at the
+   zero-cost loops' value).
+3. Iteration until the sup-norm of the Bellman update ``|T J - J|`` is below ``tol``:
+   ``"jacobi"`` plain synchronous value iteration (the paper's update); ``"gauss_seidel"``
+   (default) in-place block sweeps on the self-loop-eliminated model, in the order of a Dijkstra
+   pass from the goal, skipping blocks whose inputs have not moved; ``"policy_iteration"``
+   Howard's policy iteration with sparse-LU evaluation, finished with sweeps to ``tol``.
+   Note ``tol`` bounds the update, not the error: the error is up to ``tol`` times the expected
+   number of steps of the slowest-mixing part of the model.
 4. Greedy, deterministic policy extraction: the lowest choice index whose Q-value is within
    ``1e-12 * max(1, |min Q|)`` of the minimum; then a properness check, and a repair with
    near-optimal choices if ties let the greedy policy close a zero-cost cycle.
@@ -197,9 +202,12 @@ def _repair(
     return policy, n_changed
 
 
-def _evaluate_on(R: _Restricted, policy: np.ndarray, J: np.ndarray) -> np.ndarray:
-    """Exact cost of a proper ``policy`` on the active states: solve (I - P_pi) J = c_pi (sparse LU)."""
-    mdp, act = R.mdp, R.active
+def _evaluate(mdp: MDP, act: np.ndarray, policy: np.ndarray, J: np.ndarray) -> np.ndarray:
+    """Exact cost of ``policy`` on the states ``act``: solve (I - P_pi) J = c_pi by sparse LU.
+
+    ``act`` must be closed under the policy up to goals (the policy reaches a goal a.s. from it).
+    LU is cheap on planar (grid-like) graphs and fills in badly on expander-like ones.
+    """
     S = mdp.n_states
     pos = np.full(S, -1, dtype=np.int64)
     pos[act] = np.arange(act.size)
@@ -309,6 +317,19 @@ def _sweep_blocks(
     return blocks
 
 
+def _block_downstream(blocks: list, n_states: int) -> list[list[int]]:
+    """For each block, the blocks that read its states (possibly itself)."""
+    owner = np.full(n_states, -1, dtype=np.int64)
+    for b, blk in enumerate(blocks):
+        owner[blk[-1]] = b
+    down: list[list[int]] = [[] for _ in blocks]
+    for b, blk in enumerate(blocks):
+        for up in np.unique(owner[blk[0].indices]):
+            if up >= 0:
+                down[int(up)].append(b)
+    return down
+
+
 # ---------------------------------------------------------------------------------------------- public API
 def _goal_mask(mdp: MDP, goal_states: Sequence[int] | np.ndarray) -> np.ndarray:
     g = np.atleast_1d(np.asarray(goal_states))
@@ -355,7 +376,7 @@ def solve_ssp(
         R = _Restricted(mdp, allowed, active)
         if _zero_cost_cycle(R, goal):
             # assumption (ii) fails: start above J* (exact cost of a proper policy), iterate down
-            J = _evaluate_on(R, _repair(R, policy, goal, None)[0], J)
+            J = _evaluate(mdp, active, _repair(R, policy, goal, None)[0], J)
             from_above = True
         else:
             from_above = False
@@ -374,13 +395,25 @@ def solve_ssp(
             if not from_above:
                 J[active] = d[active]  # optimistic lower bound of J*: a far better start than 0
 
+            down = _block_downstream(blocks, S)
+            # acc[b] bounds |T J - J| on block b: 0 right after its update, then it grows by the
+            # sup-norm change of every block it reads (T is non-expansive in the sup norm). A block
+            # is recomputed only when acc[b] > tol / 2; the sweep's result is max(acc) <= tol.
+            acc = [np.inf] * len(blocks)
+            skip = 0.5 * tol
+
             def sweep() -> float:
-                delta = 0.0
-                for Pb, cb, seg, idx in blocks:
+                for b, (Pb, cb, seg, idx) in enumerate(blocks):
+                    if acc[b] <= skip:
+                        continue
                     new = np.minimum.reduceat(cb + Pb @ J, seg)
-                    delta = max(delta, float(np.max(np.abs(new - J[idx]))))
+                    change = float(np.abs(new - J[idx]).max())
                     J[idx] = new
-                return delta
+                    acc[b] = 0.0
+                    if change > 0.0:
+                        for b2 in down[b]:
+                            acc[b2] += change
+                return max(acc)
 
         if method == "policy_iteration":
             # Howard's policy iteration from the greedy policy of the Dijkstra bound, made proper.
@@ -389,7 +422,7 @@ def solve_ssp(
             start = policy.copy()
             start[active] = R.greedy(d)[1]
             pol = _repair(R, start, goal, None)[0]
-            J[:] = _evaluate_on(R, pol, J)
+            J[:] = _evaluate(mdp, active, pol, J)
             converged = False
             while iterations < max_iter:
                 iterations += 1
@@ -401,7 +434,7 @@ def solve_ssp(
                     break
                 pol = pol.copy()
                 pol[active[better]] = greedy[better]
-                J[:] = _evaluate_on(R, pol, J)
+                J[:] = _evaluate(mdp, active, pol, J)
         # value-iteration sweeps to tol (for policy iteration: a polish, usually one or two sweeps)
         for _ in range(max_iter):
             iterations += 1
@@ -458,9 +491,7 @@ def policy_evaluation(
     act = np.flatnonzero(ok & ~goal)
     J = np.zeros(S)
     if act.size:
-        R = _Restricted.__new__(_Restricted)
-        R.mdp, R.active = mdp, act
-        J = _evaluate_on(R, pol, J)
+        J = _evaluate(mdp, act, pol, J)
     J[~ok] = np.inf
     J[goal] = 0.0
     return J

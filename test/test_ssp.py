@@ -81,9 +81,7 @@ def test_self_loop_positive_cost(method):
     # "retry": goal w.p. 0.25 (cost 2), stay w.p. 0.75 (cost 1): J = (0.25*2 + 0.75*1) / 0.25 = 5.
     # "pay": goal at cost 6.  J = 5 with "retry"; with the pay cost 4.5, "pay" wins.
     for pay, value, action in ((6.0, 5.0, "retry"), (4.5, 4.5, "pay")):
-        mdp = MDP.from_choices(
-            2, [ch(1, "pay", [0], [1.0], pay), ch(1, "retry", [0, 1], [0.25, 0.75], [2.0, 1.0])]
-        )
+        mdp = MDP.from_choices(2, [ch(1, "pay", [0], [1.0], pay), ch(1, "retry", [0, 1], [0.25, 0.75], [2.0, 1.0])])
         sol = solve_ssp(mdp, [0], method=method)
         assert sol.values[1] == pytest.approx(value, abs=1e-8)
         assert mdp.actions[sol.policy[1]] == action

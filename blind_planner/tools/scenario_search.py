@@ -305,10 +305,15 @@ def explain_closed_loop(cand: Candidate, lam: float, n_samples: int | None = Non
     blind_t = [r.t_ns * 1e-9 for r in res.rows if not r.observed]
     if blind_t:   # it went blind: the last replan before that
         pick = max(i for i, r in enumerate(records) if r[0] < blind_t[0] and r[1] is not None)
-    else:         # it never did: the replan from which no planned route enters a blind tile
+    else:         # it never did: the last replan at which lambda = 1 would have crossed
+        scenario1 = cand.scenario(LAMBDAS[0], n_samples)
         pick = len(records) - 1
-        while pick > 0 and not n_blind(records[pick - 1][2], records[pick - 1][3]):
-            pick -= 1
+        for i, (_, x, a, _) in enumerate(records):
+            if x is None:
+                continue
+            r1 = PlannerCore(scenario1, LAMBDAS[0]).step(0, x, a, True)
+            if r1.policy is not None and n_blind(a, r1.policy):
+                pick = i
     t, x, a, pol = records[pick]
     out = {"name": cand.name, "lambda": lam, "metrics": {k: res.metrics[k] for k in (
         "success", "traversal_time_s", "blind_time_s", "blind_tiles_entered", "unintended_transitions",

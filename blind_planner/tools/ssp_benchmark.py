@@ -34,9 +34,10 @@ def random_mdp(
 
     Successors are local (index within ``span``) so that the graph has long chains, except that
     each successor entry is a uniformly random state with probability ``jump_probability``
-    (long jumps make the graph expander-like: hard for sparse LU, easy for value iteration). ``trap_fraction`` of the states have no
-    choice (so some states have no proper policy); ``zero_cost_fraction`` of the choices cost 0
-    (zero-cost cycles). Costs are uniform in [0.1, 2) per successor.
+    (long jumps make the graph expander-like: hard for sparse LU, easy for value iteration).
+    ``trap_fraction`` of the states have no choice (so some states have no proper policy);
+    ``zero_cost_fraction`` of the choices cost 0 (zero-cost cycles). Costs are uniform in
+    [0.1, 2) per successor.
     """
     rng = np.random.default_rng(seed)
     S = int(n_states)
@@ -157,8 +158,12 @@ def to_stormpy(mdp: MDP, goal_states: Sequence[int], *, transition_rewards: bool
 
     def build(values):
         b = ds.SparseMatrixBuilder[float](
-            rows=n_r, columns=S, entries=rows.size, force_dimensions=True,
-            has_custom_row_grouping=True, row_groups=S,
+            rows=n_r,
+            columns=S,
+            entries=rows.size,
+            force_dimensions=True,
+            has_custom_row_grouping=True,
+            row_groups=S,
         )
         b.add_next_values(rows.tolist(), cols.tolist(), values.tolist(), group_start.tolist())
         return b.build()
@@ -202,7 +207,11 @@ def stormpy_environment(precision: float = 1e-10, method: str = "sound"):
 
 
 def stormpy_solve(
-    mdp: MDP, goal_states: Sequence[int], *, precision: float = 1e-10, method: str = "sound",
+    mdp: MDP,
+    goal_states: Sequence[int],
+    *,
+    precision: float = 1e-10,
+    method: str = "sound",
     transition_rewards: bool = False,
 ):
     """Rmin=? [F "goal"] in stormpy; returns (values (S,), policy (S,) our choice index, build_s, check_s)."""
@@ -257,7 +266,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     a = ap.parse_args(argv)
     for n in a.sizes:
         mdp, goals = random_mdp(n, a.seed)
-        _bench("random", mdp, goals, a.methods, not a.no_stormpy)
+        # sparse LU (policy iteration) fills in badly on the expander-like random graphs: small n only
+        methods = [m for m in a.methods if m != "policy_iteration" or n <= 5000]
+        _bench("random", mdp, goals, methods, not a.no_stormpy)
         side = int(round(np.sqrt(n)))
         mdp, goals = grid_mdp(side, a.seed)
         _bench(f"grid {side}x{side}", mdp, goals, a.methods, not a.no_stormpy)
