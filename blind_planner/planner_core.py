@@ -12,9 +12,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import transition_system as ts
 from .abstraction import FAILURE, Abstraction, Policy
 from .config import Scenario
-from .ssp import solve_ssp
 
 #: Longest nominal route followed when publishing the plan (guards against policy cycles).
 MAX_ROUTE = 512
@@ -28,56 +28,20 @@ class PlanOutput:
     reason: str | None = None
 
 
-@dataclass
-class _System:
-    mdp: object
-    goal_states: list
-    state_of: dict
-    choice_action: list
-
-
-def _build_system(abstraction: Abstraction, goal_tile: int, lam: float, cost_model: str, failure_cost: float):
-    """Temporary builder (replaced by transition_system): tiles + a FAILURE state, goal absorbing."""
-    from .mdp import MDP, Choice
-
-    tids = sorted(abstraction.tiles)
-    state_of = {t: i for i, t in enumerate(tids)}
-    fail = len(tids)
-    observed = [abstraction.tiles[t].box.center for t in tids if not abstraction.tiles[t].blind]
-
-    def d_obs(t):
-        info = abstraction.tiles[t]
-        if not info.blind or not observed:
-            return 0.0
-        return float(min(np.linalg.norm(info.box.center - c) for c in observed))
-
-    choices = []
-    for t in tids:
-        if t == goal_tile:
-            continue
-        info = abstraction.tiles[t]
+def to_transition_inputs(abstraction: Abstraction):
+    """Abstraction -> the planner-neutral inputs of :mod:`transition_system` (excluded facets,
+    which carry no finite cost, are left out)."""
+    nodes = [ts.TileNode(tid, info.box.center, info.blind) for tid, info in sorted(abstraction.tiles.items())]
+    det, blind = [], []
+    for tid, info in sorted(abstraction.tiles.items()):
         for a in info.observed_actions:
-            if a.successor in state_of and np.isfinite(a.cost):
-                choices.append(Choice(state_of[t], (t, a.facet, a.successor), [state_of[a.successor]], [1.0],
-                                      [float(a.cost)]))
+            if np.isfinite(a.cost):
+                det.append(ts.DeterministicAction(tid, a.facet, a.successor, float(a.cost), a.label))
         for b in info.blind_actions:
-            succ, prob, cost = [], [], []
-            for dest, p in sorted(b.outcomes.items(), key=lambda kv: str(kv[0])):
-                if dest == FAILURE:
-                    succ.append(fail)
-                    cost.append(failure_cost)
-                elif dest == b.successor:
-                    succ.append(state_of[dest])
-                    cost.append(b.time_bound)
-                else:
-                    succ.append(state_of[dest])
-                    extra = lam * d_obs(dest)
-                    cost.append(extra if cost_model == "paper" else b.time_bound + extra)
-                prob.append(p)
-            choices.append(Choice(state_of[t], (t, b.facet, b.successor), succ, prob, cost))
-    choices.sort(key=lambda c: c.state)
-    mdp = MDP.from_choices(len(tids) + 1, choices)
-    return _System(mdp, [state_of[goal_tile], fail], state_of, list(mdp.actions))
+            if np.isfinite(b.time_bound):
+                outcomes = {(ts.FAILURE if k == FAILURE else k): v for k, v in b.outcomes.items()}
+                blind.append(ts.BlindAction(tid, b.facet, b.successor, float(b.time_bound), outcomes))
+    return nodes, det, blind
 
 
 class PlannerCore:
@@ -124,8 +88,10 @@ class PlannerCore:
             return PlanOutput(None)
         self._goal_changed = False
         goal_tile = abstraction.locate(self.goal)
-        system = _build_system(abstraction, goal_tile, self.lam, self.cost_model, self.failure_cost)
-        sol = solve_ssp(system.mdp, system.goal_states)
+        nodes, det, blind = to_transition_inputs(abstraction)
+        system = ts.build_transition_system(nodes, det, blind, goal_tile, lam=self.lam, cost_model=self.cost_model,
+                                            failure_cost=self.failure_cost)
+        sol = system.solve()
         self.last_solution = sol
         start_state = system.state_of[self.tile]
         if not np.isfinite(sol.values[start_state]):
@@ -135,10 +101,12 @@ class PlannerCore:
         actions: dict[int, tuple[int, int]] = {}
         values: dict[int, float] = {}
         for tid, s in system.state_of.items():
+            if tid is ts.FAILURE:
+                continue
             values[tid] = float(sol.values[s])
             c = int(sol.policy[s])
             if c >= 0:
-                tile_id, facet, successor = system.choice_action[c]
+                _, facet, successor = system.mdp.actions[c]
                 actions[tid] = (int(facet), int(successor))
         route = [self.tile]
         while route[-1] != goal_tile and route[-1] in actions and len(route) < MAX_ROUTE:

@@ -123,6 +123,8 @@ class TransitionSystem:
     """The MDP over tiles plus the maps between tiles, states and choices.
 
     States: one per tile in input order, then ``failure_state`` (tile id :data:`FAILURE`).
+    MDP action labels are ``(tile_id, facet, intended successor tile id)``: a facet facing several
+    smaller neighbours may carry one action per neighbour, so (tile, facet) alone is not unique.
     Per choice: ``choice_tile``, ``choice_facet``, ``choice_label`` ("certified", "uncertain" or
     "blind") and ``intended_state`` (state index of tau(v_i, a)). ``d_obs`` (S,) in metres.
     """
@@ -161,7 +163,7 @@ class TransitionSystem:
         return solve_ssp(self.mdp, self.terminal_states, **kwargs)
 
     def action_of(self, policy: SSPSolution | np.ndarray, tile_id: Hashable) -> tuple | None:
-        """(tile_id, facet) chosen at ``tile_id``, or None if the policy has no action there."""
+        """Action label (tile_id, facet, intended successor tile id) chosen at ``tile_id``, or None."""
         c = int(_policy_array(policy)[self.state_of[tile_id]])
         return None if c < 0 else self.mdp.actions[c]
 
@@ -298,10 +300,10 @@ def build_transition_system(
     choices: list[Choice] = []
     meta: dict = {}
 
-    def key_of(tile_id, facet):
-        k = (tile_id, facet)
+    def key_of(tile_id, facet, successor):
+        k = (tile_id, facet, successor)
         if k in meta:
-            raise InvalidModelError(f"tile {tile_id!r}, facet {facet!r}: more than one action")
+            raise InvalidModelError(f"tile {tile_id!r}, facet {facet!r}: more than one action to tile {successor!r}")
         return k
 
     def tile_state(tile_id, what):
@@ -320,7 +322,7 @@ def build_transition_system(
             raise InvalidModelError(f"{where}: a deterministic action cannot lead to FAILURE")
         j = tile_state(a.successor_tile_id, f"{where} successor")
         cost = _nonneg(a.cost, f"{where}: cost")
-        k = key_of(a.tile_id, a.facet)
+        k = key_of(a.tile_id, a.facet, a.successor_tile_id)
         meta[k] = (a.label, j)
         choices.append(Choice(s, k, [j], [1.0], cost))
 
@@ -358,7 +360,7 @@ def build_transition_system(
         total = sum(prob)
         if abs(total - 1.0) > PROBABILITY_SUM_TOL:
             raise InvalidModelError(f"{where}: outcome probabilities sum to {total!r}, must be 1")
-        k = key_of(a.tile_id, a.facet)
+        k = key_of(a.tile_id, a.facet, a.intended_tile_id)
         meta[k] = ("blind", intended)
         choices.append(Choice(s, k, succ, prob, cost))
 

@@ -84,12 +84,12 @@ def test_lambda_switches_route_at_hand_computed_value(cost_model, lam_star):
     assert lam_star == pytest.approx(14 / 3 if cost_model == "paper" else 25 / 6)
     below, v_below, _ = first_action(lam_star * (1 - 1e-6), cost_model, recovery_time=0.5)
     above, v_above, _ = first_action(lam_star * (1 + 1e-6), cost_model, recovery_time=0.5)
-    assert below == ("S", 1)  # risky route through the blind tile
-    assert above == ("S", 3)  # safe detour
+    assert below == ("S", 1, "B")  # risky route through the blind tile
+    assert above == ("S", 3, "O")  # safe detour
     assert v_below < SAFE and v_above == pytest.approx(SAFE)
     # small and large lambda, as in the case study (lambda 1 vs 300)
-    assert first_action(1.0, cost_model, recovery_time=0.5)[0] == ("S", 1)
-    assert first_action(300.0, cost_model, recovery_time=0.5)[0] == ("S", 3)
+    assert first_action(1.0, cost_model, recovery_time=0.5)[0] == ("S", 1, "B")
+    assert first_action(300.0, cost_model, recovery_time=0.5)[0] == ("S", 3, "O")
     # the value of the risky route is linear in lambda with slope p * d_obs(D) = 0.6
     lam = 0.5 * lam_star
     _, v, _ = first_action(lam, cost_model, recovery_time=0.5)
@@ -103,7 +103,7 @@ def test_failure_outcome_is_priced_and_probabilities_sum_to_one():
     )
     P = ts.mdp.transition_matrix
     np.testing.assert_allclose(np.asarray(P.sum(axis=1)).ravel(), 1.0, atol=1e-12)
-    c = ts.mdp.choice_index(ts.state_of["B"], ("B", 1))
+    c = ts.mdp.choice_index(ts.state_of["B"], ("B", 1, "G"))
     succ, prob, cost = ts.mdp.successors(c)
     out = dict(zip(succ.tolist(), zip(prob.tolist(), cost.tolist())))
     assert out[ts.failure_state] == pytest.approx((0.05, 10.0))
@@ -113,14 +113,14 @@ def test_failure_outcome_is_priced_and_probabilities_sum_to_one():
     sol = ts.solve()
     assert ts.failure_state not in sol.improper_states and sol.values[ts.failure_state] == 0.0
     assert sol.values[ts.state_of["B"]] == pytest.approx(0.75 * 1 + 0.2 * (3 + 2) + 0.05 * 10)
-    for lam, expect in ((2.35 / 0.6 * (1 - 1e-6), ("S", 1)), (2.35 / 0.6 * (1 + 1e-6), ("S", 3))):
+    for lam, expect in ((2.35 / 0.6 * (1 - 1e-6), ("S", 1, "B")), (2.35 / 0.6 * (1 + 1e-6), ("S", 3, "O"))):
         ts = build_transition_system(
             TILES, DET, blind_actions(failure=0.05), "G", lam=lam, cost_model="paper", failure_cost=10.0
         )
         assert ts.action_of(ts.solve(), "S") == expect
     # recovery model: FAILURE costs T + failure_cost
     ts = build_transition_system(TILES, DET, blind_actions(failure=0.05), "G", lam=1.0, failure_cost=10.0)
-    _, prob, cost = ts.mdp.successors(ts.mdp.choice_index(ts.state_of["B"], ("B", 1)))
+    _, prob, cost = ts.mdp.successors(ts.mdp.choice_index(ts.state_of["B"], ("B", 1, "G")))
     assert cost[-1] == pytest.approx(T + 10.0)
     # the probability of reaching the target (not FAILURE) from B is 1 - 0.05
     p_goal = ts.success_probability(ts.solve())
@@ -133,7 +133,7 @@ def test_paper_cost_flaw_and_recovery_fix():
     acts = [BlindAction("B", 1, "G", 4.0, {"G": 0.6, "O": 0.4})]
     for model, expect in (("paper", 0.0), ("recovery", 4.0 + 0.25 + 0.0)):
         ts = build_transition_system(TILES, DET, acts, "G", lam=7.0, cost_model=model, recovery_time=0.25)
-        succ, _, cost = ts.mdp.successors(ts.mdp.choice_index(ts.state_of["B"], ("B", 1)))
+        succ, _, cost = ts.mdp.successors(ts.mdp.choice_index(ts.state_of["B"], ("B", 1, "G")))
         assert dict(zip(succ.tolist(), cost.tolist()))[ts.state_of["O"]] == pytest.approx(expect)
         assert dict(zip(succ.tolist(), cost.tolist()))[ts.state_of["G"]] == pytest.approx(4.0)
 
@@ -160,7 +160,7 @@ def test_nominal_blind_sequence():
     assert seq.stop_reason == "observed" and seq.ok
     assert seq.tiles == ("A", "B1", "B2", "C") and seq.facets == (1, 1, 1)
     assert seq.blind_tiles == ("B1", "B2")
-    assert [ts.mdp.actions[c] for c in seq.choices] == [("A", 1), ("B1", 1), ("B2", 1)]
+    assert [ts.mdp.actions[c] for c in seq.choices] == [("A", 1, "B1"), ("B1", 1, "B2"), ("B2", 1, "C")]
     # from C the first successor is the target
     seq = ts.nominal_blind_sequence(sol, "C")
     assert seq.tiles == ("C", "G") and seq.stop_reason == "goal" and seq.blind_tiles == ()
@@ -173,7 +173,7 @@ def test_nominal_blind_sequence():
 def test_nominal_blind_sequence_detects_cycles_and_missing_actions():
     ts = chain_system()
     pol = np.array(ts.solve().policy)
-    pol[ts.state_of["B2"]] = ts.mdp.choice_index(ts.state_of["B2"], ("B2", 0))  # B2 -> B1 -> B2 ...
+    pol[ts.state_of["B2"]] = ts.mdp.choice_index(ts.state_of["B2"], ("B2", 0, "B1"))  # B2 -> B1 -> B2 ...
     seq = ts.nominal_blind_sequence(pol, "A")
     assert seq.stop_reason == "cycle" and seq.tiles == ("A", "B1", "B2") and not seq.ok
     pol[ts.state_of["B2"]] = -1
@@ -204,7 +204,7 @@ def test_policy_is_optimal_against_exhaustive_evaluation():
         ([DeterministicAction("S", 0, FAILURE, 1.0)], [], "cannot lead to FAILURE"),
         ([DeterministicAction("S", 0, "B", -1.0)], [], "cost must be finite"),
         ([DeterministicAction("S", 0, "B", 1.0, "maybe")], [], "label 'maybe'"),
-        ([DeterministicAction("S", 0, "B", 1.0)] * 2, [], "facet 0: more than one action"),
+        ([DeterministicAction("S", 0, "B", 1.0)] * 2, [], "facet 0: more than one action to tile 'B'"),
         ([], [BlindAction("B", 1, "G", 1.0, {"G": 0.5, "D": 0.4})], "facet 1: outcome probabilities sum to"),
         ([], [BlindAction("B", 1, "G", 1.0, {"D": 1.0})], "do not contain the intended tile"),
         ([], [BlindAction("B", 1, "G", 1.0, {"G": 1.2, "D": -0.2})], "probability of outcome 'D'"),
@@ -240,5 +240,15 @@ def test_unreachable_tiles_are_reported_not_dropped():
     assert ts.state_of["D"] in sol.improper_states.tolist()
     # B's only action may slip into D, so B is improper too; S must take the detour
     assert ts.state_of["B"] in sol.improper_states.tolist()
-    assert ts.action_of(sol, "S") == ("S", 3)
+    assert ts.action_of(sol, "S") == ("S", 3, "O")
     assert ts.action_of(sol, "D") is None
+
+
+def test_one_facet_may_face_several_neighbours():
+    # a facet facing two smaller neighbours carries one action per neighbour (distinct labels)
+    det = [DeterministicAction("S", 1, "B", 1.0), DeterministicAction("S", 1, "O", 0.4), DET[2]]
+    ts = build_transition_system(TILES, det, blind_actions(), "G", lam=1.0)
+    labels = [ts.mdp.actions[c] for c in ts.mdp.choices_of(ts.state_of["S"])]
+    assert labels == [("S", 1, "B"), ("S", 1, "O")]
+    assert [ts.choice_facet[c] for c in ts.mdp.choices_of(ts.state_of["S"])] == [1, 1]
+    assert ts.action_of(ts.solve(), "S") == ("S", 1, "O")  # 0.4 + 2.5 < 1 + J(B) = 1 + 0.8 + 0.2 * 6
