@@ -46,7 +46,8 @@ DEFAULTS: dict[str, Any] = {
         "seed": 0,
     },
     "reachability": {"exit_margin": 0.05, "side_margin": 0.05, "bounds_reference": "intersection"},
-    "identification": {"min_samples": 6, "excitation_amplitude": 1.0, "max_condition": 1.0e6},
+    "identification": {"min_samples": 6, "excitation_amplitude": 1.0, "max_condition": 1.0e6,
+                       "refit_while_driving": False},
     "control": {"rate_hz": 20.0, "blind_watchdog_s": 30.0},
     "sim": {
         "lockstep": True,
@@ -77,7 +78,7 @@ _POSITIVE = ("target_tolerance", "partition.coarse_size", "partition.h_min", "ex
 _NON_NEGATIVE = ("lipschitz.L_df", "lipschitz.L_g", "risk.lambda", "sim.real_time_factor", "gate.noise_std",
                  "reachability.exit_margin", "reachability.side_margin")
 _INTEGERS = ("risk.n_samples", "risk.seed", "sim.seed", "gate.seed", "identification.min_samples")
-_BOOLS = ("sim.lockstep", "sim.gui")
+_BOOLS = ("sim.lockstep", "sim.gui", "identification.refit_while_driving")
 
 
 class ScenarioError(ConfigError):

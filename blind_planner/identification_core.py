@@ -10,6 +10,12 @@ applied over the previous step, and
   plays it in ``IDENTIFY`` mode);
 * when an identification is ready, stores the model and rebuilds the abstraction.
 
+After a tile is identified the identifier keeps collecting the samples of the driving phase; when
+the robot leaves the tile the model is refit on all of them (least squares over every sample
+gathered in the tile, paper §III-A) and the abstraction rebuilt — when
+``identification.refit_while_driving`` is true (off by default: the case study's lambda flip was
+established without it and does not survive it, see docs/ARCHITECTURE.md §7).
+
 The very first identification has no prior: its probes cannot cancel the drift, so the robot may
 leave the start tile before the fit is ready. That identifier then keeps going across the tile
 boundary until it is ready and its model is assigned to the tile where it started. Later ones have
@@ -50,7 +56,10 @@ class IdentificationCore:
         ip = scenario["identification"]
         self.max_condition = float(ip["max_condition"])
         self.excitation_amplitude = float(ip["excitation_amplitude"])
-        self.n_identified_samples = 0
+        self.refit_while_driving = bool(ip["refit_while_driving"])
+        self.driving: OnlineIdentifier | None = None      # keeps gathering samples after identification
+        self.driving_tile: int | None = None
+        self.driving_samples_at_fit = 0
 
     def _start_identifier(self, tile: int) -> None:
         box = self.builder.partition.box(tile)
@@ -58,11 +67,27 @@ class IdentificationCore:
                                            excitation_amplitude=0.5 * self.excitation_amplitude)
         self.identifier_tile = tile
 
+    def _finish_refit(self, events: list) -> bool:
+        """Refit the tile just left with all its samples; True if its model changed."""
+        ident, tile = self.driving, self.driving_tile
+        self.driving = self.driving_tile = None
+        if tile not in self.builder.partition:
+            return False   # refined away meanwhile; its children inherited the model
+        res = ident.result()
+        if not res.ok or res.n_samples <= self.driving_samples_at_fit:
+            return False
+        self.builder.add_identified(tile, res.model)
+        events.append({"event": "tile_refit", "tile": tile, "samples": res.n_samples,
+                       "residual_rms": res.residual_rms, "condition": res.condition_number})
+        return True
+
     def step(self, t_ns: int, x: np.ndarray | None, u_prev: np.ndarray | None) -> IdentificationOutput:
         t = t_ns * 1e-9
         events: list[dict] = []
         rebuild = self.abstraction is None
         # 1. The previous step's sample is complete now that u_prev is known.
+        if self.driving is not None and self.last is not None and u_prev is not None:
+            self.driving.add(self.last[0], self.last[1], u_prev)
         if self.identifier is not None and self.last is not None and u_prev is not None:
             self.identifier.add(self.last[0], self.last[1], u_prev)
             if self.identifier.ready():
@@ -71,8 +96,14 @@ class IdentificationCore:
                 events.append({"event": "tile_identified", "tile": self.identifier_tile,
                                "samples": res.n_samples, "residual_rms": res.residual_rms,
                                "condition": res.condition_number})
+                if self.refit_while_driving and self.identifier.prior is not None:
+                    self.driving, self.driving_tile = self.identifier, self.identifier_tile
+                    self.driving_samples_at_fit = res.n_samples
                 self.identifier = None
                 rebuild = True
+        # 1b. Leaving the tile (or sight): refit it on every sample gathered there (paper §III-A).
+        if self.driving is not None and (x is None or self.builder.partition.locate(x) != self.driving_tile):
+            rebuild = self._finish_refit(events) or rebuild
         # 2. Tile entry with a pose: refine and maybe start identifying.
         if x is not None:
             tile = self.builder.partition.locate(x)

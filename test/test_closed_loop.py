@@ -65,3 +65,14 @@ def test_in_process_cli_run_writes_its_files_even_when_it_fails(tmp_path):
     rows = list(csv.DictReader(open(out / "trajectory.csv")))
     assert len(rows) == 7 and rows[0]["mode"] == "IDENTIFY"
     assert (out / "events.jsonl").read_text().count("tile_entry") >= 1
+
+
+def test_refit_while_driving_uses_the_driving_samples():
+    scenario = Scenario.load("config/ci_small.yaml", ["identification.refit_while_driving=true"])
+    res = run_closed_loop(scenario)
+    assert res.result is RunResult.SUCCEEDED, res.failure_reason
+    refits = [e for e in res.events if e["event"] == "tile_refit"]
+    identified = {e["tile"]: e["samples"] for e in res.events if e["event"] == "tile_identified"}
+    assert refits, "no tile was refit on its driving samples"
+    for e in refits:
+        assert e["samples"] > identified[e["tile"]] and e["residual_rms"] < 0.05
