@@ -87,7 +87,8 @@ class AbstractionBuilder:
         self.partition.refine_segment(scenario.start, scenario.target, self.h_min)
         self.models: dict[int, AffineModel] = {}
         self.version = 0
-        self._blind_cache: dict[tuple[int, int], tuple[float, BlindFacetSolution | None]] = {}
+        #: (tile, facet) -> (reference distance, result, reference tile id, reference model)
+        self._blind_cache: dict[tuple[int, int], tuple] = {}
         self.stats = BuildStats()
         rp = scenario["reachability"]
         self.exit_margin = float(rp["exit_margin"]) or 1e-3
@@ -261,16 +262,19 @@ class AbstractionBuilder:
             ref_id, ref_model = near
             dist = float(np.linalg.norm(ref_model.x_ref - box.center))
             cached = self._blind_cache.get((info.tile_id, k))
-            # Re-solve only when the reference got materially closer (Theta's radii halved). The
-            # cache holds per-facet results; successor tiles are looked up afresh every build, so
-            # a neighbour split by a later refinement is never referred to by a stale id.
-            if cached is not None and dist > REFRESH_RATIO * cached[0] - 1e-9:
+            # Re-solve when the reference got materially closer (Theta's radii halved) or the
+            # reference tile's model was re-identified. The cache holds per-facet results;
+            # successor tiles are looked up afresh every build, so a neighbour split by a later
+            # refinement is never referred to by a stale id.
+            # (A reference refined away lives on, re-centred, in its children: still the same model.)
+            same_reference_model = cached is not None and self.models.get(cached[2], cached[3]) is cached[3]
+            if cached is not None and same_reference_model and dist > REFRESH_RATIO * cached[0] - 1e-9:
                 solved = cached[1]
                 stats.blind_cached += 1
             else:
                 theta = predicted_model_set(ref_model, box.center, self.L_df, self.L_g)
                 solved = self._solve_blind_facet(info.tile_id, box, k, theta)
-                self._blind_cache[(info.tile_id, k)] = (dist, solved)
+                self._blind_cache[(info.tile_id, k)] = (dist, solved, ref_id, ref_model)
                 stats.blind_solved += 1
             if solved is None:
                 labels.append(EXCLUDED)

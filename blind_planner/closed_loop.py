@@ -44,7 +44,7 @@ class ClosedLoopResult:
 
 def step_ns(scenario: Scenario) -> int:
     """Control period in integer nanoseconds (the lockstep stamp unit)."""
-    return int(round(1e9 / float(scenario["control.rate_hz"])))
+    return scenario.period_ns
 
 
 def run_closed_loop(scenario: Scenario, max_steps: int | None = None, progress=None) -> ClosedLoopResult:
@@ -52,13 +52,13 @@ def run_closed_loop(scenario: Scenario, max_steps: int | None = None, progress=N
     wall0 = time.perf_counter()
     dt_ns = step_ns(scenario)
     dt = dt_ns * 1e-9
-    sim = SimCore(scenario.dynamics(), scenario.start, dt, altitude=float(scenario["sim.altitude"]),
-                  tracking=scenario["sim.tracking"])
     gate = GateCore(scenario.blind_regions, float(scenario["gate.noise_std"]),
                     float(scenario["gate.drop_probability"]), int(scenario["gate.seed"]))
     ident = IdentificationCore(scenario)
     planner = PlannerCore(scenario)
     ctrl = ControllerCore(scenario)
+    sim = SimCore(scenario.dynamics(), scenario.start, dt, altitude=float(scenario["sim.altitude"]),
+                  tracking=scenario["sim.tracking"])      # last: nothing after it can fail before the try
     workspace = scenario.workspace
     target, tol = scenario.target, float(scenario["target_tolerance"])
     k_max = int(np.floor(float(scenario["sim.max_sim_time"]) / dt + 1e-9))
@@ -96,13 +96,15 @@ def run_closed_loop(scenario: Scenario, max_steps: int | None = None, progress=N
                 result, reason = RunResult.FAILED_BLIND_TOO_LONG, "blind longer than control.blind_watchdog_s"
                 break
             rows.append(StepRecord(t_ns, x_true, out.u.copy(), decision.observed, out.tile, out.mode.value))
-            if float(np.linalg.norm(x_true - target)) <= tol and decision.observed:
+            if float(np.linalg.norm(x_true - target)) <= tol:   # the run monitor's rule (true pose)
                 result, reason = RunResult.SUCCEEDED, None
                 break
             if progress is not None:
                 progress(t_ns * 1e-9, out.tile, out.mode.value, not decision.observed)
             sim.step(out.u)
             u_prev = out.u
+    except KeyboardInterrupt:
+        result, reason = RunResult.INTERRUPTED, "interrupted"
     finally:
         sim.close()
     res = ClosedLoopResult(result, reason, rows, events)
@@ -179,11 +181,7 @@ def run_to_folder(scenario: Scenario, out_dir) -> FolderOutcome:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     scenario.dump(out / "scenario.resolved.yaml")
-    try:
-        res = run_closed_loop(scenario)
-    except KeyboardInterrupt:
-        res = ClosedLoopResult(RunResult.INTERRUPTED, "interrupted", [], [])
-        res.metrics = summarise(scenario, res, 0.0)
+    res = run_closed_loop(scenario)   # an interrupt ends it as INTERRUPTED with the rows so far
     n, m = scenario.n, scenario.m
     header = ["t"] + [f"x{i + 1}" for i in range(n)] + [f"u{i + 1}" for i in range(m)] + ["observed", "tile", "mode"]
     lines = [",".join(header)]

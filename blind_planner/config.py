@@ -46,7 +46,7 @@ DEFAULTS: dict[str, Any] = {
         "seed": 0,
     },
     "reachability": {"exit_margin": 0.05, "side_margin": 0.05, "bounds_reference": "intersection"},
-    "identification": {"min_samples": 6, "excitation_amplitude": 1.0, "max_condition": 1.0e6,
+    "identification": {"min_samples": 6, "excitation_amplitude": 1.0, "max_condition": 1.0e3,
                        "refit_while_driving": False},
     "control": {"rate_hz": 20.0, "blind_watchdog_s": 30.0},
     "sim": {
@@ -78,6 +78,7 @@ _POSITIVE = ("target_tolerance", "partition.coarse_size", "partition.h_min", "ex
 _NON_NEGATIVE = ("lipschitz.L_df", "lipschitz.L_g", "risk.lambda", "sim.real_time_factor", "gate.noise_std",
                  "reachability.exit_margin", "reachability.side_margin")
 _INTEGERS = ("risk.n_samples", "risk.seed", "sim.seed", "gate.seed", "identification.min_samples")
+_AT_LEAST = {"identification.min_samples": 3}
 _BOOLS = ("sim.lockstep", "sim.gui", "identification.refit_while_driving")
 
 
@@ -180,10 +181,19 @@ def validate(raw: Any, source: str = "") -> dict:
           "must be a non-negative integer")
     check(_BOOLS, lambda v: isinstance(v, bool), "must be true or false")
     check(("gate.drop_probability",), lambda v: _is_number(v) and 0 <= v < 1, "must be a probability in [0, 1)")
+    check(("exploration.p_prior",), lambda v: _is_number(v) and 0 < v < 1, "must be a probability in (0, 1)")
+    check(("reachability.exit_margin",), lambda v: not _is_number(v) or v > 0,
+          "must be positive (the strict '>' of eq. reachOriginal1 needs a margin)")
+    sim = sc.get("sim") if isinstance(sc.get("sim"), dict) else {}
+    if sim.get("lockstep") is False and _is_number(sim.get("real_time_factor")) and sim["real_time_factor"] == 0:
+        problems.append(("sim.lockstep", "false needs sim.real_time_factor > 0 (real-time mode); "
+                                         "real_time_factor 0 means lockstep"))
     check(("name",), lambda v: isinstance(v, str) and v != "", "must be a non-empty string")
     for path, allowed in _ENUMS.items():
         check((path,), lambda v, a=allowed: v in a, f"must be one of {list(allowed)}")
     check(("risk.n_samples",), lambda v: not isinstance(v, int) or v >= 100, "must be at least 100")
+    for path, low in _AT_LEAST.items():
+        check((path,), lambda v, lo=low: not isinstance(v, int) or v >= lo, f"must be at least {low}")
 
     ws = _check_box(sc.get("workspace"), "workspace", problems) if "workspace" in sc else None
     n = ws.shape[0] if ws is not None else None
@@ -323,8 +333,14 @@ class Scenario:
         return np.asarray(self.data["target"], dtype=float)
 
     @property
+    def period_ns(self) -> int:
+        """Control period in integer nanoseconds: the lockstep stamp unit (t_k = k * period_ns)."""
+        return int(round(1e9 / float(self.data["control"]["rate_hz"])))
+
+    @property
     def dt(self) -> float:
-        return 1.0 / float(self.data["control"]["rate_hz"])
+        """Control period in seconds, ``period_ns * 1e-9``."""
+        return self.period_ns * 1e-9
 
     def dynamics(self):
         """True dynamics: for the simulator and tests only, never for the planner."""
@@ -358,7 +374,7 @@ def node_parameters(scenario: Scenario, scenario_file: str | Path, monitored: bo
                              "drop_probability": float(s["gate.drop_probability"]), "seed": int(s["gate.seed"])},
         "identification": {**common},
         "ssp_planner": {**common, "lambda": float(s["risk.lambda"])},
-        "controller": {**common, "rate_hz": float(s["control.rate_hz"]), "lockstep": bool(s["sim.lockstep"])},
+        "controller": {**common},
     }
 
 

@@ -93,7 +93,7 @@ class ControllerCore:
     def _start_schedule(self, t_ns: int, entry_state: np.ndarray, abstraction: Abstraction, policy: Policy) -> bool:
         from .open_loop_plan import build_blind_schedule
         plan = build_blind_schedule(entry_state, abstraction, policy, self.dt, robust=self.schedule_kind == "robust",
-                                    input_box=self.input_box)
+                                    input_box=self.input_box, last_observed_tile=self.last_tile)
         if plan is None:
             self.schedule = None
             return False
@@ -122,6 +122,7 @@ class ControllerCore:
         if self.blind_since_ns is not None:
             events.append({"event": "sight_regained", "blind_for_s": (t_ns - self.blind_since_ns) * 1e-9})
             self.blind_since_ns = None
+            self.nominal_state = None
         tile = abstraction.locate(x) if abstraction is not None else None
         if self.schedule is not None or self.expected_exit_tile is not None:
             if self.expected_exit_tile is not None and tile is not None and tile != self.expected_exit_tile:
@@ -137,6 +138,15 @@ class ControllerCore:
         blind = bool(info.blind) if info is not None else False
         if float(np.linalg.norm(x - self.target)) <= self.tolerance:
             return ControlOutput(self._hold(model or self.last_model, x), Mode.DONE, tile, blind)
+        if info is not None and info.blind:
+            # Seen inside a blind tile (its box reaches beyond the blind region): feedback with the
+            # nominal model's reach law for the policy's blind action.
+            action = policy.actions.get(tile) if policy is not None else None
+            for b in (info.blind_actions if action is not None else []):
+                if (b.facet, b.successor) == action:
+                    return ControlOutput(interpolate_vertex_values(info.box, b.vertex_inputs, x), Mode.REACH,
+                                         tile, True)
+            return ControlOutput(self._hold(self.last_model, x), Mode.HOLD, tile, True)
         if excitation_u is not None or (info is not None and model is None):
             u = np.zeros(self.scenario.m) if excitation_u is None else np.asarray(excitation_u, dtype=float)
             return ControlOutput(u, Mode.IDENTIFY, tile, blind)

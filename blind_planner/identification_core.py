@@ -55,6 +55,7 @@ class IdentificationCore:
         self.abstraction: Abstraction | None = None
         ip = scenario["identification"]
         self.max_condition = float(ip["max_condition"])
+        self.min_samples = int(ip["min_samples"])
         self.excitation_amplitude = float(ip["excitation_amplitude"])
         self.refit_while_driving = bool(ip["refit_while_driving"])
         self.driving: OnlineIdentifier | None = None      # keeps gathering samples after identification
@@ -64,7 +65,8 @@ class IdentificationCore:
     def _start_identifier(self, tile: int) -> None:
         box = self.builder.partition.box(tile)
         self.identifier = OnlineIdentifier(box, self.s.input_box, self.dt, prior=self.builder.prior_for(tile),
-                                           excitation_amplitude=0.5 * self.excitation_amplitude)
+                                           excitation_amplitude=0.5 * self.excitation_amplitude,
+                                           min_samples=self.min_samples, max_condition=self.max_condition)
         self.identifier_tile = tile
 
     def _finish_refit(self, events: list) -> bool:

@@ -15,14 +15,29 @@ from .abstraction import Abstraction, Policy
 MAX_LEGS = 64
 
 
-def nominal_blind_legs(entry_state, abstraction: Abstraction, policy: Policy):
-    """``(legs, final_observed_tile)`` for the blind sequence from the tile containing ``entry_state``.
+def first_blind_tile(entry_state, abstraction: Abstraction, policy: Policy, last_observed_tile=None):
+    """The blind tile the schedule starts in: the one containing ``entry_state``, or, when that
+    one-step prediction still lies in an observed tile, the policy's successor of the last
+    observed tile."""
+    tile = abstraction.locate(entry_state)
+    if tile is not None and abstraction.tiles[tile].blind:
+        return tile
+    for start in (tile, last_observed_tile):
+        if start is not None and start in policy.actions:
+            successor = policy.actions[start][1]
+            if successor in abstraction.tiles and abstraction.tiles[successor].blind:
+                return successor
+    return None
 
-    Returns ``([], None)`` when the entry state is not in a blind tile with a usable policy action.
+
+def nominal_blind_legs(entry_state, abstraction: Abstraction, policy: Policy, last_observed_tile=None):
+    """``(legs, final_observed_tile)`` for the blind sequence starting at :func:`first_blind_tile`.
+
+    Returns ``([], None)`` when there is no blind tile to start in or no usable policy action.
     """
     from .open_loop import Leg
 
-    tile = abstraction.locate(entry_state)
+    tile = first_blind_tile(entry_state, abstraction, policy, last_observed_tile)
     legs = []
     seen = set()
     while tile is not None and abstraction.tiles[tile].blind and tile not in seen and len(legs) < MAX_LEGS:
@@ -44,15 +59,15 @@ def nominal_blind_legs(entry_state, abstraction: Abstraction, policy: Policy):
 
 
 def build_blind_schedule(entry_state, abstraction: Abstraction, policy: Policy, dt: float, robust: bool = True,
-                         max_time: float = 60.0, input_box=None):
+                         max_time: float = 60.0, input_box=None, last_observed_tile=None):
     """``(OpenLoopSchedule, expected first observed tile)`` or None when no blind sequence applies."""
     from .open_loop import build_schedule
 
     entry_state = np.asarray(entry_state, dtype=float)
-    legs, final_tile = nominal_blind_legs(entry_state, abstraction, policy)
+    legs, final_tile = nominal_blind_legs(entry_state, abstraction, policy, last_observed_tile)
     if not legs:
         return None
-    # The entry state may sit a hair outside the first blind box (it was predicted one step ahead).
+    # The entry state may sit outside the first blind box (it was predicted one step ahead).
     box = legs[0].box
     entry = np.clip(entry_state, box.lo, box.hi)
     schedule = build_schedule(entry, legs, dt, max_time=max_time, robust=robust, input_box=input_box)

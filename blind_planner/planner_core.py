@@ -56,11 +56,16 @@ class PlannerCore:
         self.policy: Policy | None = None
         self.version = 0
         self.tile: int | None = None
-        self._goal_changed = False
         self.last_solution = None
 
     def set_goal(self, goal) -> str | None:
-        """Accept a new goal, or return why it is rejected (outside the workspace / blind)."""
+        """Check a goal from ``goal_pose``; return why it is rejected, or None when accepted.
+
+        Rejected: a wrong dimension, outside the workspace, inside a blind region (no pose there to
+        confirm arrival, the paper's Assumption 3), or different from the scenario's ``target``:
+        the partition refinement, the controller's final approach and the run monitor all work
+        toward the scenario's target, so a new goal at run time is not supported yet.
+        """
         goal = np.asarray(goal, dtype=float)
         if goal.shape != self.s.target.shape:
             return f"goal has dimension {goal.shape[0]}, the workspace {self.s.target.shape[0]}"
@@ -69,16 +74,16 @@ class PlannerCore:
         for i, b in enumerate(self.blind_regions):
             if b.contains(goal):
                 return f"goal {goal.tolist()} lies in blind region {i} {b.bounds()} (no pose there to confirm arrival)"
-        if not np.array_equal(goal, self.goal):
-            self.goal = goal
-            self._goal_changed = True
+        if not np.allclose(goal, self.s.target, rtol=0.0, atol=1e-9):
+            return (f"goal {goal.tolist()} differs from the scenario target {self.s.target.tolist()}: changing the "
+                    "goal at run time is not supported yet (set `target` in the scenario)")
         return None
 
     def step(self, t_ns: int, x, abstraction: Abstraction | None, new_abstraction: bool) -> PlanOutput:
         if abstraction is None:
             return PlanOutput(None)
         events: list[dict] = []
-        replan = new_abstraction or self._goal_changed
+        replan = new_abstraction
         if x is not None:
             tile = abstraction.locate(x)
             if tile != self.tile:
@@ -86,7 +91,6 @@ class PlannerCore:
                 self.tile = tile
         if not replan or self.tile is None:
             return PlanOutput(None)
-        self._goal_changed = False
         goal_tile = abstraction.locate(self.goal)
         nodes, det, blind = to_transition_inputs(abstraction)
         system = ts.build_transition_system(nodes, det, blind, goal_tile, lam=self.lam, cost_model=self.cost_model,

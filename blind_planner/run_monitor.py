@@ -52,7 +52,7 @@ FAILURE_EVENTS = {
 
 def step_ns(scenario: Scenario) -> int:
     """Control period in integer nanoseconds, as every stamp of the lockstep protocol uses it."""
-    return int(round(1e9 / float(scenario["control.rate_hz"])))
+    return scenario.period_ns
 
 
 class RunTracker:

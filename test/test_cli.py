@@ -32,8 +32,8 @@ def bad_scenario(tmp_path) -> Path:
 def test_validate_prints_the_resolved_scenario(case_study_path, capsys):
     assert cli.main(["validate", "--scenario", str(case_study_path), "--set", "risk.lambda=300"]) == 0
     out = yaml.safe_load(capsys.readouterr().out)
-    assert out["risk"]["lambda"] == 300 and out["risk"]["n_samples"] == 10000  # override and a default
-    assert out["target"] == [6.5, 6.5]
+    assert out["risk"]["lambda"] == 300 and out["risk"]["cost_model"] == "recovery"  # override and a default
+    assert out["target"] == [-1.5, 1.5]
 
 
 def test_validate_lists_every_problem_with_its_key_path(bad_scenario, capsys):

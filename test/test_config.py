@@ -57,6 +57,11 @@ def test_case_study_loads_with_defaults():
         (lambda r: r["risk"].update(estimator="magic"), "risk.estimator", "one of"),
         (lambda r: r.pop("target"), "target", "missing"),
         (lambda r: r.update(partition=3), "partition", "mapping"),
+        (lambda r: r["exploration"].update(p_prior="abc"), "exploration.p_prior", "probability"),
+        (lambda r: r["exploration"].update(p_prior=5), "exploration.p_prior", "probability"),
+        (lambda r: r["sim"].update(lockstep=False), "sim.lockstep", "real_time_factor > 0"),
+        (lambda r: r.update(reachability={"exit_margin": 0}), "reachability.exit_margin", "positive"),
+        (lambda r: r.update(identification={"min_samples": 1}), "identification.min_samples", "at least 3"),
     ],
 )
 def test_each_error_names_its_key(mutate, key, words):

@@ -93,3 +93,25 @@ def test_watchdog_fires_when_blind_too_long(world):
     for k in range(1, 8):
         events += core.step(k * DT_NS, None, a, p, None).events
     assert any(e["event"] == "blind_too_long" for e in events)
+
+
+def test_seen_inside_a_blind_tile_uses_the_nominal_reach_law(world):
+    s, a, p = world
+    blind_tile = next(t for t in p.route if a.tiles[t].blind)
+    info = a.tiles[blind_tile]
+    x = info.box.center
+    out = ControllerCore(s).step(0, x, a, p, None)
+    action = next(b for b in info.blind_actions if (b.facet, b.successor) == p.actions[blind_tile])
+    assert out.mode is Mode.REACH and out.tile_blind
+    assert np.allclose(out.u, interpolate_vertex_values(info.box, action.vertex_inputs, x))
+
+
+def test_first_blind_tile_falls_back_to_the_policy_successor(world):
+    from blind_planner.open_loop_plan import first_blind_tile
+
+    s, a, p = world
+    first = next(i for i, t in enumerate(p.route) if a.tiles[t].blind)
+    last_obs = p.route[first - 1]
+    inside_observed = a.tiles[last_obs].box.center          # a prediction that is still in sight
+    assert first_blind_tile(inside_observed, a, p, last_obs) == p.route[first]
+    assert first_blind_tile(a.tiles[p.route[first]].box.center, a, p) == p.route[first]

@@ -26,7 +26,8 @@ def test_goal_outside_workspace_or_blind_is_rejected():
     assert "outside the workspace" in core.set_goal([9.0, 0.0])
     assert "blind region" in core.set_goal([0.5, 0.0])
     assert "dimension" in core.set_goal([0.0, 0.0, 0.0])
-    assert core.set_goal([-3.0, -3.0]) is None and np.array_equal(core.goal, [-3.0, -3.0])
+    assert "not supported" in core.set_goal([-3.0, -3.0])
+    assert core.set_goal(s.target) is None
 
 
 def test_policy_route_follows_actions_to_the_goal(setup):
@@ -53,8 +54,7 @@ def test_replans_only_on_triggers(setup):
     assert core.step(2, None, a, False).policy is None                # blind step, nothing new
     other = np.array(s.start) + np.array([0.0, -1.0])
     assert core.step(3, other, a, False).policy is not None           # tile entry
-    assert core.set_goal([-3.0, -3.0]) is None
-    assert core.step(4, other, a, False).policy is not None           # new goal
+    assert core.step(4, other, a, True).policy is not None            # new abstraction
 
 
 def test_policy_json_round_trip(setup):

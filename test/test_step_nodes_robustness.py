@@ -19,6 +19,13 @@ BAD_STRINGS = [
     String(data='{"schema": "blind_planner/tick", "version": 1, "data": {"observed": true}}'),
     String(data='{"schema": "blind_planner/tick", "version": 1, "data": {"stamp_ns": "zero"}}'),
     String(data='{"schema": "blind_planner/abstraction", "version": 1, "data": {"tiles": 3}}'),
+    # Well-formed ticks with wrong-typed fields: a string "false" must not read as True.
+    String(data='{"schema": "blind_planner/tick", "version": 1, "data": {"stamp_ns": 0, "observed": "false", '
+                '"abstraction_version": 0, "excitation_u": null, "policy_version": 0}}'),
+    String(data='{"schema": "blind_planner/tick", "version": 1, "data": {"stamp_ns": 0, "observed": true, '
+                '"abstraction_version": "x", "excitation_u": "abc", "policy_version": -1}}'),
+    String(data='{"schema": "blind_planner/tick", "version": 1, "data": {"stamp_ns": 0, "observed": true, '
+                '"abstraction_version": 0, "excitation_u": [1.0], "policy_version": 0}}'),
 ]
 
 
@@ -28,13 +35,22 @@ def _nan_pose() -> PoseStamped:
     return msg
 
 
-@pytest.mark.parametrize("node, topics", [
-    ("identification", ["blind_planner/gate_tick", "pose", "cmd_vel"]),
-    ("ssp_planner", ["blind_planner/identification_tick", "pose", "blind_planner/abstraction", "goal_pose"]),
+N = len(BAD_STRINGS)
+
+
+# Rejections each node must log per per-step topic (latched topics keep only their last message, and
+# the last typed tick cases are valid where a node does not need those fields).
+@pytest.mark.parametrize("node, topics, expected", [
+    ("identification", ["blind_planner/gate_tick", "pose", "cmd_vel"],
+     {"blind_planner/gate_tick": N - 2, "pose": 2, "cmd_vel": 1}),
+    ("ssp_planner", ["blind_planner/identification_tick", "pose", "blind_planner/abstraction", "goal_pose"],
+     {"blind_planner/identification_tick": N - 1, "pose": 2}),
     ("controller", ["blind_planner/identification_tick", "blind_planner/planner_tick", "pose",
-                    "blind_planner/abstraction", "blind_planner/policy"]),
+                    "blind_planner/abstraction", "blind_planner/policy"],
+     {"blind_planner/identification_tick": N, "blind_planner/planner_tick": N - 2, "pose": 2}),
 ])
-def test_node_survives_malformed_messages(node, topics, node_processes, ros_harness, tmp_path):  # noqa: F811
+def test_node_survives_malformed_messages(node, topics, expected, node_processes, ros_harness,  # noqa: F811
+                                          tmp_path):
     params = node_parameter_files(Scenario.load("config/ci_small.yaml", ["risk.n_samples=200"]), tmp_path)
     proc = node_processes(f"blind_planner.nodes.{node}", params[node])
     h = ros_harness
@@ -64,7 +80,8 @@ def test_node_survives_malformed_messages(node, topics, node_processes, ros_harn
     h.spin_for(2.0)
     assert proc.alive(), proc.output()
     out = proc.output()
-    assert "dropped" in out or "rejected" in out
+    for topic, count in expected.items():
+        assert out.count(f"[{topic}]") >= count, (topic, out)
     # Still working: a valid gate tick + pose drives the identification node to its own tick.
     if node == "identification":
         ticks = h.record("blind_planner/identification_tick", String)

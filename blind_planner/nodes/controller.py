@@ -69,7 +69,7 @@ class Controller(StepNode, Node):
             return
         try:
             p = Policy.from_dict(d)
-        except (KeyError, TypeError, ValueError) as exc:
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
             self.get_logger().error(f"dropped a malformed policy: {exc!r}")
             return
         self.keep_version(self.policies, p.version, p)

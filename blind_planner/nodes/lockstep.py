@@ -8,6 +8,7 @@ of recent steps so a resent step is answered with exactly the same messages.
 
 from __future__ import annotations
 
+import math
 from collections import OrderedDict
 
 
@@ -74,7 +75,7 @@ class StepNode:
         from .common import STATUS, STATUS_QOS, load_scenario_parameter
 
         self.scenario = load_scenario_parameter(self)
-        self.dt_ns = int(round(1e9 / float(self.scenario["control.rate_hz"])))
+        self.dt_ns = self.scenario.period_ns
         self.n, self.m = self.scenario.n, self.scenario.m
         self.poses = StampBuffer()
         self.abstractions: dict = {}
@@ -94,17 +95,30 @@ class StepNode:
             self.get_logger().error(f"dropped a bad message: {exc}")
             return None
 
+    def _tick_field_ok(self, key: str, value) -> bool:
+        def nonneg_int(v):
+            return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+        if key == "observed":
+            return isinstance(value, bool)
+        if key.endswith("_version"):
+            return nonneg_int(value)
+        if key == "excitation_u":
+            return value is None or (isinstance(value, list) and len(value) == self.m and all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value))
+        return True
+
     def decode_tick(self, msg, topic: str, required: tuple = ()) -> dict | None:
-        """Decode a lockstep tick; None (logged) unless it has an integer ``stamp_ns`` >= 0 and the
-        ``required`` keys."""
+        """Decode a lockstep tick; None (logged) unless ``stamp_ns`` is an integer >= 0 and every
+        ``required`` key is present with the right type (``observed`` a bool, ``*_version`` an
+        integer >= 0, ``excitation_u`` null or m finite numbers)."""
         d = self.decode(msg, "blind_planner/tick", topic)
         if d is None:
             return None
         stamp = d.get("stamp_ns")
-        missing = [k for k in required if k not in d]
-        if not isinstance(stamp, int) or isinstance(stamp, bool) or stamp < 0 or missing:
-            self.get_logger().error(f"[{topic}] dropped a tick without a valid stamp_ns or with missing keys "
-                                    f"{missing}: {d!r}")
+        bad = [k for k in required if k not in d or not self._tick_field_ok(k, d[k])]
+        if not isinstance(stamp, int) or isinstance(stamp, bool) or stamp < 0 or bad:
+            self.get_logger().error(f"[{topic}] dropped a tick with an invalid stamp_ns or fields {bad}: {d!r}")
             return None
         return d
 
@@ -144,7 +158,7 @@ class StepNode:
             return
         try:
             a = Abstraction.from_dict(d)
-        except (KeyError, TypeError, ValueError) as exc:
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
             self.get_logger().error(f"dropped a malformed abstraction: {exc!r}")
             return
         self.keep_version(self.abstractions, a.version, a)

@@ -2,10 +2,11 @@
 
 Wraps :class:`blind_planner.planner_core.PlannerCore`. Step k runs once it has identification tick
 k, pose k when observed, and the abstraction version that tick names. It replans on each tile entry
-with a pose, on each new abstraction and on a new goal, then publishes the policy
+with a pose and on each new abstraction, then publishes the policy
 (``blind_planner/policy``, latched JSON), the nominal route (``plan``, nav_msgs/Path through tile
 centres and facet midpoints), tile markers, and its tick ``blind_planner/planner_tick``
-``{stamp_ns, policy_version}``. A goal outside the workspace or in a blind region is rejected
+``{stamp_ns, policy_version}``. A goal on ``goal_pose`` outside the workspace, in a blind region,
+or different from the scenario's target (a run-time goal change is not supported yet) is rejected
 with a logged reason and a status (``event: goal_rejected``), not planned.
 """
 
