@@ -86,3 +86,20 @@ def test_two_lockstep_runs_are_identical(runs):
     a = (base / "a" / "trajectory.csv").read_bytes()
     b = (base / "b" / "trajectory.csv").read_bytes()
     assert a == b and len(a) > 1000
+
+
+def test_case_study_lambda_300_avoids_the_blind_region_under_ros(tmp_path):
+    """The route matches lambda under ROS too: the case study at lambda = 300 goes around (no true pose
+    inside the blind box, never blind) and reproduces the in-process run."""
+    out = tmp_path / "cs300"
+    cmd = [sys.executable, "-m", "blind_planner.cli", "run", "--scenario", "config/case_study.yaml", "--set",
+           "risk.lambda=300", "--out", str(out), "--no-progress", "--launcher", "module", "--wall-limit", "600"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["success"] and metrics["blind_time_s"] == 0
+    box = Scenario.load("config/case_study.yaml").blind_regions[0]
+    truth = _poses(out / "bag", "/ground_truth/pose")
+    assert len(truth) > 100 and not any(box.contains(p) for p in truth)
+    reference = run_closed_loop(Scenario.load("config/case_study.yaml", ["risk.lambda=300"]))
+    assert metrics["traversal_time_s"] == reference.metrics["traversal_time_s"]
