@@ -93,3 +93,22 @@ def test_json_round_trip_and_rejections():
         encode_json("blind_planner/policy", {"x": float("nan")})
     with pytest.raises(ValueError):
         encode_json("unknown/schema", {})
+
+
+def test_markers_show_every_tile_and_policy_arrow():
+    from visualization_msgs.msg import Marker
+
+    from blind_planner.abstraction import Abstraction, Policy, TileInfo
+    from blind_planner.geometry import Box
+    from msg_adapters.markers import abstraction_markers
+
+    tiles = {0: TileInfo(0, Box([0, 0], [1, 1]), False), 1: TileInfo(1, Box([1, 0], [2, 1]), True)}
+    a = Abstraction(3, 0, tiles, target_tile=0)
+    p = Policy(1, 3, 0, 1, {1: (0, 0)}, {0: 0.0, 1: 1.0}, [1, 0])
+    arr = abstraction_markers(a, p, 5)
+    assert arr.markers[0].action == Marker.DELETEALL
+    cubes = [m for m in arr.markers if m.ns == "tiles"]
+    arrows = [m for m in arr.markers if m.ns == "policy"]
+    assert len(cubes) == 2 and len(arrows) == 1
+    assert arrows[0].points[1].x < arrows[0].points[0].x          # tile 1 points toward -x1 (facet 0)
+    assert all(m.header.frame_id == "map" for m in cubes)
