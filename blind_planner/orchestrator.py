@@ -31,6 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
 
+from . import ros_env
 from .config import NODE_NAMES, Scenario, node_parameter_files
 from .errors import OrchestratorError
 from .nodes.common import APPLIED_CMD, CLOCK, CMD_VEL, GATE_TICK, GROUND_TRUTH_POSE
@@ -99,20 +100,8 @@ class StopRequest:
 def _process_environment(env: dict[str, str]) -> Iterator[None]:
     """Apply the run's discovery range and log dir to this process while the run's context lives."""
     keys = ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_LOG_DIR", "ROS_LOCALHOST_ONLY")
-    saved = {k: os.environ.get(k) for k in keys}
-    for k in keys:
-        if k in env:
-            os.environ[k] = env[k]
-        else:
-            os.environ.pop(k, None)
-    try:
+    with ros_env.environment_applied({k: env.get(k) for k in keys}):
         yield
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
 
 
 def node_processes(out_dir: Path, params: dict[str, Path], env: dict[str, str], launcher: str = "auto",

@@ -55,17 +55,28 @@ def isolated_env(domain_id: int, log_dir: str | Path, base: dict | None = None,
 
 
 @contextlib.contextmanager
+def environment_applied(values: dict[str, str | None]) -> Iterator[None]:
+    """Set (or, for None, unset) environment variables of this process; restore them afterwards."""
+    saved = {k: os.environ.get(k) for k in values}
+    try:
+        for k, v in values.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+@contextlib.contextmanager
 def isolated_ros_environment(log_dir: str | Path, discovery: str = "LOCALHOST") -> Iterator[dict[str, str]]:
     """Set an isolated environment on this process for the duration (restored afterwards)."""
     with domain_id_lease() as did:
         env = isolated_env(did, log_dir, discovery=discovery)
-        saved = {k: os.environ.get(k) for k in env}
-        os.environ.update(env)
-        try:
+        with environment_applied(env):
             yield env
-        finally:
-            for k, v in saved.items():
-                if v is None:
-                    os.environ.pop(k, None)
-                else:
-                    os.environ[k] = v
