@@ -47,8 +47,13 @@ def step_ns(scenario: Scenario) -> int:
     return scenario.period_ns
 
 
-def run_closed_loop(scenario: Scenario, max_steps: int | None = None, progress=None) -> ClosedLoopResult:
-    """Run the scenario to success, failure, or ``sim.max_sim_time``; return rows, events, metrics."""
+def run_closed_loop(scenario: Scenario, max_steps: int | None = None, progress=None,
+                    observer=None) -> ClosedLoopResult:
+    """Run the scenario to success, failure, or ``sim.max_sim_time``; return rows, events, metrics.
+
+    ``observer(t_ns, x_true, observed, abstraction, policy)`` (optional) is called every step with
+    the planner's current view, e.g. to count blind-tile exits against their predicted outcomes.
+    """
     wall0 = time.perf_counter()
     dt_ns = step_ns(scenario)
     dt = dt_ns * 1e-9
@@ -96,6 +101,8 @@ def run_closed_loop(scenario: Scenario, max_steps: int | None = None, progress=N
                 result, reason = RunResult.FAILED_BLIND_TOO_LONG, "blind longer than control.blind_watchdog_s"
                 break
             rows.append(StepRecord(t_ns, x_true, out.u.copy(), decision.observed, out.tile, out.mode.value))
+            if observer is not None:
+                observer(t_ns, x_true, decision.observed, abstraction, policy)
             if float(np.linalg.norm(x_true - target)) <= tol:   # the run monitor's rule (true pose)
                 result, reason = RunResult.SUCCEEDED, None
                 break
