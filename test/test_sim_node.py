@@ -273,7 +273,9 @@ def test_dynamic_tracking_mode_in_the_node(node_processes, ros_harness, tmp_path
 
 @pytest.mark.timeout(60)
 def test_config_error_exits_with_code_2(node_processes, tmp_path):  # noqa: F811
-    sim = node_processes(SIM, sim_params(tmp_path, scenario(lockstep=False, real_time_factor=0.0)))
+    # The scenario validator rejects this combination before any process starts (test_config); here
+    # the node's own check is exercised by overriding its parameters directly.
+    sim = node_processes(SIM, sim_params(tmp_path, scenario(), lockstep=False, real_time_factor=0.0))
     deadline = time.monotonic() + 30
     while sim.alive() and time.monotonic() < deadline:
         time.sleep(0.1)
