@@ -155,17 +155,20 @@ class Policy:
     values: dict[int, float]                  # expected cost to go (inf where no proper policy)
     route: list[int]                          # nominal tile sequence from start_tile to the target
     lam: float = 1.0
+    goal: list[float] | None = None           # the goal this policy leads to (None: the scenario target)
 
     def to_dict(self) -> dict:
         return {"version": self.version, "abstraction_version": self.abstraction_version, "stamp_ns": self.stamp_ns,
                 "start_tile": self.start_tile, "lambda": self.lam,
                 "actions": {str(k): [int(f), int(s)] for k, (f, s) in sorted(self.actions.items())},
                 "values": {str(k): (None if not np.isfinite(v) else float(v)) for k, v in sorted(self.values.items())},
-                "route": [int(r) for r in self.route]}
+                "route": [int(r) for r in self.route],
+                "goal": None if self.goal is None else [float(v) for v in self.goal]}
 
     @classmethod
     def from_dict(cls, d: dict) -> Policy:
         return cls(int(d["version"]), int(d["abstraction_version"]), int(d["stamp_ns"]), int(d["start_tile"]),
                    {int(k): (int(v[0]), int(v[1])) for k, v in d["actions"].items()},
                    {int(k): (float("inf") if v is None else float(v)) for k, v in d["values"].items()},
-                   [int(r) for r in d["route"]], float(d.get("lambda", 1.0)))
+                   [int(r) for r in d["route"]], float(d.get("lambda", 1.0)),
+                   None if d.get("goal") is None else [float(v) for v in d["goal"]])

@@ -86,8 +86,8 @@ class ControllerCore:
             return np.zeros(self.scenario.m)
         return bounded_least_squares_input(model, x, np.zeros(self.scenario.n), self.input_box)
 
-    def _final_approach(self, model: AffineModel, x) -> np.ndarray:
-        desired = self.final_gain * (self.target - x)
+    def _final_approach(self, model: AffineModel, x, goal) -> np.ndarray:
+        desired = self.final_gain * (goal - x)
         return bounded_least_squares_input(model, x, desired, self.input_box)
 
     def _start_schedule(self, t_ns: int, entry_state: np.ndarray, abstraction: Abstraction, policy: Policy) -> bool:
@@ -136,7 +136,9 @@ class ControllerCore:
         if model is not None:
             self.last_model = model
         blind = bool(info.blind) if info is not None else False
-        if float(np.linalg.norm(x - self.target)) <= self.tolerance:
+        goal = self.target if policy is None or policy.goal is None else np.asarray(policy.goal, dtype=float)
+        goal_tile = abstraction.locate(goal) if abstraction is not None else None
+        if float(np.linalg.norm(x - goal)) <= self.tolerance:
             return ControlOutput(self._hold(model or self.last_model, x), Mode.DONE, tile, blind)
         if info is not None and info.blind:
             # Seen inside a blind tile (its box reaches beyond the blind region): feedback with the
@@ -152,8 +154,8 @@ class ControllerCore:
             return ControlOutput(u, Mode.IDENTIFY, tile, blind)
         if info is None:
             return ControlOutput(self._hold(self.last_model, x), Mode.HOLD, tile, blind)
-        if tile == abstraction.target_tile:
-            return ControlOutput(self._final_approach(model, x), Mode.FINAL_APPROACH, tile, blind)
+        if tile == goal_tile:
+            return ControlOutput(self._final_approach(model, x, goal), Mode.FINAL_APPROACH, tile, blind)
         action = policy.actions.get(tile) if policy is not None else None
         if action is not None:
             facet, successor = action

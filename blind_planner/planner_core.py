@@ -51,6 +51,7 @@ class PlannerCore:
         self.cost_model = scenario["risk.cost_model"]
         self.failure_cost = float(scenario["risk.failure_cost"])
         self.goal = scenario.target
+        self._goal_changed = False
         self.workspace = scenario.workspace
         self.blind_regions = scenario.blind_regions
         self.policy: Policy | None = None
@@ -59,31 +60,33 @@ class PlannerCore:
         self.last_solution = None
 
     def set_goal(self, goal) -> str | None:
-        """Check a goal from ``goal_pose``; return why it is rejected, or None when accepted.
+        """Accept a new goal (replanned at the next step), or return why it is rejected.
 
-        Rejected: a wrong dimension, outside the workspace, inside a blind region (no pose there to
-        confirm arrival, the paper's Assumption 3), or different from the scenario's ``target``:
-        the partition refinement, the controller's final approach and the run monitor all work
-        toward the scenario's target, so a new goal at run time is not supported yet.
+        Rejected: a wrong dimension, outside the workspace, or inside a blind region (no pose there
+        to confirm arrival, the paper's Assumption 3). The policy carries the goal, so the
+        controller's final approach follows it; the partition keeps being refined toward the
+        scenario's target.
         """
         goal = np.asarray(goal, dtype=float)
         if goal.shape != self.s.target.shape:
             return f"goal has dimension {goal.shape[0]}, the workspace {self.s.target.shape[0]}"
+        if not np.all(np.isfinite(goal)):
+            return f"goal {goal.tolist()} is not finite"
         if not self.workspace.contains(goal):
             return f"goal {goal.tolist()} is outside the workspace {self.workspace.bounds()}"
         for i, b in enumerate(self.blind_regions):
             if b.contains(goal):
                 return f"goal {goal.tolist()} lies in blind region {i} {b.bounds()} (no pose there to confirm arrival)"
-        if not np.allclose(goal, self.s.target, rtol=0.0, atol=1e-9):
-            return (f"goal {goal.tolist()} differs from the scenario target {self.s.target.tolist()}: changing the "
-                    "goal at run time is not supported yet (set `target` in the scenario)")
+        if not np.array_equal(goal, self.goal):
+            self.goal = goal
+            self._goal_changed = True
         return None
 
     def step(self, t_ns: int, x, abstraction: Abstraction | None, new_abstraction: bool) -> PlanOutput:
         if abstraction is None:
             return PlanOutput(None)
         events: list[dict] = []
-        replan = new_abstraction
+        replan = new_abstraction or self._goal_changed
         if x is not None:
             tile = abstraction.locate(x)
             if tile != self.tile:
@@ -91,6 +94,7 @@ class PlannerCore:
                 self.tile = tile
         if not replan or self.tile is None:
             return PlanOutput(None)
+        self._goal_changed = False
         goal_tile = abstraction.locate(self.goal)
         nodes, det, blind = to_transition_inputs(abstraction)
         system = ts.build_transition_system(nodes, det, blind, goal_tile, lam=self.lam, cost_model=self.cost_model,
@@ -119,7 +123,8 @@ class PlannerCore:
                 break
             route.append(nxt)
         self.version += 1
-        self.policy = Policy(self.version, abstraction.version, t_ns, self.tile, actions, values, route, self.lam)
+        self.policy = Policy(self.version, abstraction.version, t_ns, self.tile, actions, values, route, self.lam,
+                             [float(v) for v in self.goal])
         events.append({"event": "replanned", "version": self.version, "tile": self.tile,
                        "value": values[self.tile], "route": route, "iterations": int(sol.iterations),
                        "solve_time_s": float(sol.solve_time_s)})

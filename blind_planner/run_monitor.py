@@ -209,6 +209,14 @@ class RunTracker:
         event = data.get("event")
         message = str(data.get("message", ""))
         extra = {k: v for k, v in data.items() if k not in ("node", "event", "message", "level", "stamp_ns")}
+        if event == "goal_accepted":
+            try:
+                goal = np.asarray(data.get("goal", []), dtype=float)
+            except (TypeError, ValueError):
+                goal = np.zeros(0)
+            if goal.shape == self.target.shape and np.all(np.isfinite(goal)):
+                self.target = goal     # success and final error follow the planner's goal
+                self.events.emit("goal_accepted", stamp, node=node, goal=goal.tolist())
         if event == "replanned":
             self.replans += 1
             self.events.emit("replanned", stamp, node=node, message=message, **extra)

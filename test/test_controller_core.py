@@ -115,3 +115,18 @@ def test_first_blind_tile_falls_back_to_the_policy_successor(world):
     inside_observed = a.tiles[last_obs].box.center          # a prediction that is still in sight
     assert first_blind_tile(inside_observed, a, p, last_obs) == p.route[first]
     assert first_blind_tile(a.tiles[p.route[first]].box.center, a, p) == p.route[first]
+
+
+def test_final_approach_follows_the_policys_goal(world):
+    s, a, p = world
+    core_p = PlannerCore(s)
+    assert core_p.set_goal([-3.0, -2.5]) is None
+    policy = core_p.step(0, s.start, a, True).policy
+    assert policy.goal == [-3.0, -2.5]
+    near = np.array([-3.3, -2.3])
+    assert a.locate(near) == a.locate(policy.goal)
+    out = ControllerCore(s).step(0, near, a, policy, None)
+    assert out.mode is Mode.FINAL_APPROACH
+    v = a.tiles[a.locate(near)].model.velocity(near, out.u)
+    assert v @ (np.array(policy.goal) - near) > 0
+    assert ControllerCore(s).step(0, np.array(policy.goal), a, policy, None).mode is Mode.DONE

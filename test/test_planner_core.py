@@ -26,8 +26,8 @@ def test_goal_outside_workspace_or_blind_is_rejected():
     assert "outside the workspace" in core.set_goal([9.0, 0.0])
     assert "blind region" in core.set_goal([0.5, 0.0])
     assert "dimension" in core.set_goal([0.0, 0.0, 0.0])
-    assert "not supported" in core.set_goal([-3.0, -3.0])
-    assert core.set_goal(s.target) is None
+    assert "not finite" in core.set_goal([np.nan, 0.0])
+    assert core.set_goal([-3.0, -3.0]) is None and np.array_equal(core.goal, [-3.0, -3.0])
 
 
 def test_policy_route_follows_actions_to_the_goal(setup):
@@ -55,6 +55,10 @@ def test_replans_only_on_triggers(setup):
     other = np.array(s.start) + np.array([0.0, -1.0])
     assert core.step(3, other, a, False).policy is not None           # tile entry
     assert core.step(4, other, a, True).policy is not None            # new abstraction
+    assert core.set_goal([-3.0, -3.0]) is None
+    new = core.step(5, other, a, False).policy                        # new goal
+    assert new is not None and new.goal == [-3.0, -3.0] and new.route[-1] == a.locate([-3.0, -3.0])
+    assert core.step(6, other, a, False).policy is None
 
 
 def test_policy_json_round_trip(setup):

@@ -91,3 +91,28 @@ def test_node_survives_malformed_messages(node, topics, expected, node_processes
             "node": "observation_gate", "stamp_ns": 0, "observed": True, "dropped": False}))
         assert h.spin_until(lambda: len(ticks) >= 1, 60.0), proc.output()
     assert proc.alive()
+
+
+def test_planner_node_accepts_and_rejects_goals(node_processes, ros_harness, tmp_path):  # noqa: F811
+    import json
+
+    params = node_parameter_files(Scenario.load("config/ci_small.yaml", ["risk.n_samples=200"]), tmp_path)
+    proc = node_processes("blind_planner.nodes.ssp_planner", params["ssp_planner"])
+    h = ros_harness
+    statuses = h.record("blind_planner/status", String)
+    goal_pub = h.node.create_publisher(PoseStamped, "goal_pose", LATCHED_QOS)
+    assert h.spin_until(lambda: goal_pub.get_subscription_count() >= 1, 30.0)
+    assert h.wait_matched(["blind_planner/status"], 30.0)
+
+    def events():
+        return [json.loads(m.data)["data"] for m in statuses]
+
+    for goal in ([9.0, 0.0], [0.5, 0.0], [-3.0, -2.5]):       # outside, blind, valid
+        goal_pub.publish(state_to_pose(goal, 0))
+        n = len(events())
+        assert h.spin_until(lambda n=n: len(events()) > n, 20.0), proc.output()
+    kinds = [(e.get("event"), e.get("goal")) for e in events()]
+    assert kinds[0][0] == "goal_rejected" and kinds[1][0] == "goal_rejected"
+    assert kinds[2] == ("goal_accepted", [-3.0, -2.5])
+    assert "outside the workspace" in events()[0]["reason"] and "blind region" in events()[1]["reason"]
+    assert proc.alive()

@@ -5,9 +5,11 @@ k, pose k when observed, and the abstraction version that tick names. It replans
 with a pose and on each new abstraction, then publishes the policy
 (``blind_planner/policy``, latched JSON), the nominal route (``plan``, nav_msgs/Path through tile
 centres and facet midpoints), tile markers, and its tick ``blind_planner/planner_tick``
-``{stamp_ns, policy_version}``. A goal on ``goal_pose`` outside the workspace, in a blind region,
-or different from the scenario's target (a run-time goal change is not supported yet) is rejected
-with a logged reason and a status (``event: goal_rejected``), not planned.
+``{stamp_ns, policy_version}``. A goal on ``goal_pose`` is checked (outside the workspace or in a
+blind region: rejected with a logged reason and a status ``event: goal_rejected``, not planned);
+an accepted goal (status ``goal_accepted``) is planned for from the step being processed when it
+arrives, and the policy carries it to the controller. (In lockstep a goal sent before the run starts
+keeps the run deterministic; one sent mid-run takes effect at a wall-clock-dependent step.)
 """
 
 from __future__ import annotations
@@ -74,6 +76,7 @@ class SspPlanner(StepNode, Node):
             self.publish_status("warn", event="goal_rejected", reason=reason, goal=goal.tolist())
         else:
             self.get_logger().info(f"goal set to {goal.tolist()}")
+            self.publish_status("ok", event="goal_accepted", goal=goal.tolist(), stamp_ns=self.next_stamp)
 
     def _on_tick(self, msg: String) -> None:
         d = self.decode_tick(msg, IDENTIFICATION_TICK, ("observed", "abstraction_version"))
