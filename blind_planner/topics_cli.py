@@ -258,17 +258,24 @@ def do_list(args: argparse.Namespace, node, executor, out) -> int:
     return EXIT_OK
 
 
+def _message_class_of(node, executor, topic: str, timeout: float):
+    """Wait for ``topic`` to appear and import its message class; None (reason on stderr) if not."""
+    type_name = _wait_for_type(node, executor, topic, timeout)
+    if type_name is None:
+        print(f"topic {topic} did not appear within {timeout:g} s", file=sys.stderr)
+        return None
+    try:
+        return import_message(type_name)
+    except ImportError as exc:
+        print(exc, file=sys.stderr)
+        return None
+
+
 def do_echo(args: argparse.Namespace, node, executor, out) -> int:
     topic = normalize_topic(args.topic)
     start = time.monotonic()
-    type_name = _wait_for_type(node, executor, topic, args.timeout)
-    if type_name is None:
-        print(f"topic {topic} did not appear within {args.timeout:g} s", file=sys.stderr)
-        return EXIT_FAILED
-    try:
-        cls = import_message(type_name)
-    except ImportError as exc:
-        print(exc, file=sys.stderr)
+    cls = _message_class_of(node, executor, topic, args.timeout)
+    if cls is None:
         return EXIT_FAILED
     _spin_for(executor, min(args.wait, 0.5))  # let the other publishers of the topic show up
     received: list[Any] = []
@@ -297,14 +304,8 @@ def rate_stats(times: list[float]) -> dict | None:
 
 def do_hz(args: argparse.Namespace, node, executor, out) -> int:
     topic = normalize_topic(args.topic)
-    type_name = _wait_for_type(node, executor, topic, args.timeout)
-    if type_name is None:
-        print(f"topic {topic} did not appear within {args.timeout:g} s", file=sys.stderr)
-        return EXIT_FAILED
-    try:
-        cls = import_message(type_name)
-    except ImportError as exc:
-        print(exc, file=sys.stderr)
+    cls = _message_class_of(node, executor, topic, args.timeout)
+    if cls is None:
         return EXIT_FAILED
     times: list[float] = []
     node.create_subscription(cls, topic, lambda _data: times.append(time.monotonic()),

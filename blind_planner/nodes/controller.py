@@ -64,16 +64,8 @@ class Controller(StepNode, Node):
         self._advance()
 
     def _on_policy(self, msg: String) -> None:
-        d = self.decode(msg, "blind_planner/policy", POLICY)
-        if d is None:
-            return
-        try:
-            p = Policy.from_dict(d)
-        except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
-            self.get_logger().error(f"dropped a malformed policy: {exc!r}")
-            return
-        self.keep_version(self.policies, p.version, p)
-        self._advance()
+        if self.decode_versioned(msg, "blind_planner/policy", POLICY, Policy, self.policies):
+            self._advance()
 
     def _advance(self) -> None:
         while self.next_stamp in self.plan_ticks and self.next_stamp in self.ident_ticks:

@@ -149,20 +149,28 @@ class StepNode:
             self.poses.put(stamp, x)
             self._advance()
 
+    def decode_versioned(self, msg, schema: str, topic: str, cls, store: dict) -> bool:
+        """Decode a latched, versioned document into ``cls`` and keep it in ``store`` by version.
+
+        False (logged) when it is invalid or malformed.
+        """
+        d = self.decode(msg, schema, topic)
+        if d is None:
+            return False
+        try:
+            doc = cls.from_dict(d)
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
+            self.get_logger().error(f"[{topic}] dropped a malformed {schema}: {exc!r}")
+            return False
+        self.keep_version(store, doc.version, doc)
+        return True
+
     def on_abstraction(self, msg) -> None:
         from ..abstraction import Abstraction
         from .common import ABSTRACTION
 
-        d = self.decode(msg, "blind_planner/abstraction", ABSTRACTION)
-        if d is None:
-            return
-        try:
-            a = Abstraction.from_dict(d)
-        except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
-            self.get_logger().error(f"dropped a malformed abstraction: {exc!r}")
-            return
-        self.keep_version(self.abstractions, a.version, a)
-        self._advance()
+        if self.decode_versioned(msg, "blind_planner/abstraction", ABSTRACTION, Abstraction, self.abstractions):
+            self._advance()
 
     def resend(self, stamp: int, publisher) -> bool:
         """Re-send the cached outputs of an already processed step; True if ``stamp`` is old."""
