@@ -42,11 +42,6 @@ class ClosedLoopResult:
     metrics: dict = field(default_factory=dict)
 
 
-def step_ns(scenario: Scenario) -> int:
-    """Control period in integer nanoseconds (the lockstep stamp unit)."""
-    return scenario.period_ns
-
-
 def run_closed_loop(scenario: Scenario, max_steps: int | None = None, progress=None,
                     observer=None) -> ClosedLoopResult:
     """Run the scenario to success, failure, or ``sim.max_sim_time``; return rows, events, metrics.
@@ -55,7 +50,7 @@ def run_closed_loop(scenario: Scenario, max_steps: int | None = None, progress=N
     the planner's current view, e.g. to count blind-tile exits against their predicted outcomes.
     """
     wall0 = time.perf_counter()
-    dt_ns = step_ns(scenario)
+    dt_ns = scenario.period_ns
     dt = dt_ns * 1e-9
     gate = GateCore(scenario.blind_regions, float(scenario["gate.noise_std"]),
                     float(scenario["gate.drop_probability"]), int(scenario["gate.seed"]))
@@ -121,7 +116,7 @@ def run_closed_loop(scenario: Scenario, max_steps: int | None = None, progress=N
 
 def summarise(scenario: Scenario, res: ClosedLoopResult, wall_time_s: float, abstraction=None) -> dict:
     """metrics.json content from the rows and events (same keys as the ROS run's monitor)."""
-    dt = step_ns(scenario) * 1e-9
+    dt = scenario.dt
     rows = res.rows
     tiles = []
     for r in rows:
@@ -161,7 +156,7 @@ def summarise(scenario: Scenario, res: ClosedLoopResult, wall_time_s: float, abs
     }
 
 
-__all__ = ["ClosedLoopResult", "Mode", "StepRecord", "run_closed_loop", "step_ns", "summarise"]
+__all__ = ["ClosedLoopResult", "Mode", "StepRecord", "run_closed_loop", "summarise"]
 
 
 @dataclass

@@ -50,11 +50,6 @@ FAILURE_EVENTS = {
 }
 
 
-def step_ns(scenario: Scenario) -> int:
-    """Control period in integer nanoseconds, as every stamp of the lockstep protocol uses it."""
-    return scenario.period_ns
-
-
 class RunTracker:
     """ROS-free bookkeeping of one run: outcome, trajectory rows, events and metrics."""
 
@@ -66,7 +61,7 @@ class RunTracker:
         self.target = scenario.target
         self.tolerance = float(scenario["target_tolerance"])
         self.blind_boxes = scenario.blind_regions
-        self.dt_ns = step_ns(scenario)
+        self.dt_ns = scenario.period_ns
         self.max_ns = int(round(float(scenario["sim.max_sim_time"]) * 1e9))
         self.events = EventLog(self.out_dir / "events.jsonl")
         kw = {} if lag_steps is None else {"lag_steps": lag_steps}
