@@ -48,31 +48,68 @@ def _json_safe(value: Any) -> Any:
     return value
 
 
+#: Order of events that share a stamp in the closed events.jsonl: gate, controller state, node
+#: status, the pose-derived ones, then a node death (stamped with the latest sim time seen, it is the
+#: last thing that happened); the run's end always comes last (see :class:`EventLog`).
+EVENT_ORDER = {
+    "sight_lost": 0, "sight_regained": 0,
+    "tile_entered": 1, "mode_changed": 1,
+    "target_reached": 3,
+    "node_died": 4,
+}
+DEFAULT_EVENT_RANK = 2
+TERMINAL_EVENTS = {"run_end_decided": 1, "run_end": 2}
+
+
+def event_sort_key(record: dict, stamp: int, seq: int) -> tuple:
+    """Key of a closed events.jsonl line: terminal events last, then stamp, stream rank, node, arrival."""
+    name = record.get("event")
+    return (TERMINAL_EVENTS.get(name, 0), stamp, EVENT_ORDER.get(name, DEFAULT_EVENT_RANK),
+            str(record.get("node", "")), seq)
+
+
 class EventLog:
-    """events.jsonl: one JSON object per line with the sim time of the event, flushed per line.
+    """events.jsonl: one JSON object per line with the sim time of the event.
 
     Line keys: ``event`` (name), ``t`` (sim seconds or null), ``stamp_ns`` (int or null) and the
-    event's own fields.
+    event's own fields. While the run goes, lines are appended and flushed in arrival order, so a
+    run that dies keeps what it saw. :meth:`close` rewrites the file (temporary file and rename) in
+    stamp order: the streams of a ROS run arrive interleaved in a wall-clock-dependent way, and
+    the closed file of a lockstep run must not depend on it. Ties on one stamp go by
+    :data:`EVENT_ORDER`, then node name, then arrival; an event without a stamp keeps the place
+    as if it had the stamp of the event before it; ``run_end_decided`` and ``run_end`` are always last.
     """
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, sort_on_close: bool = True):
         self.path = Path(path)
+        self.sort_on_close = sort_on_close
         self._fh = open(self.path, "w", encoding="utf-8")
+        self._lines: list[tuple[tuple, str]] = []
+        self._last_stamp = -1
         self.count = 0
 
     def emit(self, event: str, stamp_ns: int | None, **fields: Any) -> dict:
         record = {"event": event, "stamp_ns": stamp_ns, "t": None if stamp_ns is None else stamp_ns / 1e9}
         record.update(_json_safe(fields))
         if self._fh is not None:
-            self._fh.write(json.dumps(record, sort_keys=True, separators=(",", ":")) + "\n")
+            line = json.dumps(record, sort_keys=True, separators=(",", ":")) + "\n"
+            self._fh.write(line)
             self._fh.flush()
+            if stamp_ns is not None:
+                self._last_stamp = stamp_ns
+            self._lines.append((event_sort_key(record, self._last_stamp, self.count), line))
             self.count += 1
         return record
 
     def close(self) -> None:
-        if self._fh is not None:
-            self._fh.close()
-            self._fh = None
+        if self._fh is None:
+            return
+        self._fh.close()
+        self._fh = None
+        if self.sort_on_close:
+            tmp = self.path.with_name(self.path.name + ".tmp")
+            tmp.write_text("".join(line for _, line in sorted(self._lines)), encoding="utf-8")
+            os.replace(tmp, self.path)
 
 
 class TrajectoryWriter:

@@ -371,9 +371,12 @@ def test_closed_loop_success_is_recorded_and_deterministic(case_study_path, tmp_
     assert sum(r[5] == "0" for r in rows) == ma["blind_steps"]
     names = [e["event"] for e in read_events(a / "events.jsonl")]
     assert names.count("sight_lost") == 1 and names.count("sight_regained") == 1
-    # events.jsonl is in arrival order across topics (each line carries its stamp), so only the
-    # run's end is ordered: the target is reached, then the end is decided and written.
+    # The closed events.jsonl is in stamp order whatever order the topics arrived in, the run's end
+    # last, and so repeatable across two lockstep runs.
     assert names[-2:] == ["run_end_decided", "run_end"] and names.count("target_reached") == 1
+    stamps = [e["stamp_ns"] for e in read_events(a / "events.jsonl")[:-2] if e["stamp_ns"] is not None]
+    assert stamps == sorted(stamps)
+    assert (a / "events.jsonl").read_bytes() == (b / "events.jsonl").read_bytes()
     counts = read_bag_counts(a / "bag")
     assert counts["/ground_truth/pose"] >= ma["steps"] and counts["/goal_pose"] == 1
     assert counts["/cmd_vel"] >= ma["steps"] - 1 and counts["/blind_planner/gate_tick"] >= ma["steps"]

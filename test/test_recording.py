@@ -103,6 +103,41 @@ def test_event_log_lines(tmp_path):
         {"event": "run_end", "stamp_ns": None, "t": None, "result": "succeeded", "value": None}]
 
 
+def _emit_all(log, events):
+    for name, stamp, fields in events:
+        log.emit(name, stamp, **fields)
+
+
+def test_event_log_closes_in_stamp_order_whatever_the_arrival_order(tmp_path):
+    # Two ROS-like arrival orders of the same events: the gate's tick stream lags the poses.
+    a = [("tile_entered", 0, {"tile": "a"}), ("sight_lost", DT, {}), ("replanned", DT, {"node": "ssp_planner"}),
+         ("status_error", DT, {"node": "controller"}), ("sight_regained", 2 * DT, {}),
+         ("target_reached", 3 * DT, {}), ("run_end_decided", 3 * DT, {}), ("run_end", 3 * DT, {})]
+    b = [a[0], a[3], a[2], a[5], a[6], a[1], ("node_died", None, {"node": "x"}), a[4], a[7]]
+    for name, events in (("a", a), ("b", b)):
+        log = EventLog(tmp_path / f"{name}.jsonl")
+        _emit_all(log, events)
+        if name == "b":  # before close the file is in arrival order (a crashed run keeps it)
+            assert [e["event"] for e in read_events(tmp_path / "b.jsonl")][:3] == [
+                "tile_entered", "status_error", "replanned"]
+        log.close()
+    names_a = [e["event"] for e in read_events(tmp_path / "a.jsonl")]
+    assert names_a == ["tile_entered", "sight_lost", "status_error", "replanned", "sight_regained",
+                       "target_reached", "run_end_decided", "run_end"]
+    names_b = [e["event"] for e in read_events(tmp_path / "b.jsonl")]
+    # the unstamped event sorts with the stamp of the line before it (the sight loss at DT)
+    assert names_b == ["tile_entered", "sight_lost", "status_error", "replanned", "node_died", "sight_regained",
+                       "target_reached", "run_end_decided", "run_end"]
+    assert not (tmp_path / "b.jsonl.tmp").exists()
+
+
+def test_event_log_can_keep_arrival_order(tmp_path):
+    log = EventLog(tmp_path / "e.jsonl", sort_on_close=False)
+    _emit_all(log, [("sight_regained", 2 * DT, {}), ("sight_lost", DT, {})])
+    log.close()
+    assert [e["event"] for e in read_events(tmp_path / "e.jsonl")] == ["sight_regained", "sight_lost"]
+
+
 def test_write_json_atomic_rejects_nan_and_leaves_no_partial_file(tmp_path):
     path = write_json_atomic(tmp_path / "m.json", {"a": 1})
     assert json.loads(path.read_text()) == {"a": 1}

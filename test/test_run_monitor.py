@@ -99,13 +99,13 @@ def test_success_metrics_trajectory_and_events(scenario, tmp_path):
         ("tile_entered", 0), ("mode_changed", 0),
         ("sight_lost", DT), ("tile_entered", DT), ("mode_changed", DT),
         ("sight_regained", 3 * DT), ("tile_entered", 3 * DT), ("mode_changed", 3 * DT),
-        ("replanned", 3 * DT), ("unintended_transition", 3 * DT), ("status_error", 3 * DT),
-        ("target_reached", 4 * DT), ("run_end_decided", 4 * DT), ("mode_changed", 4 * DT),
+        ("unintended_transition", 3 * DT), ("status_error", 3 * DT), ("replanned", 3 * DT),
+        ("mode_changed", 4 * DT), ("target_reached", 4 * DT), ("run_end_decided", 4 * DT),
         ("run_end", 4 * DT)]
     ev = read_events(tmp_path / "events.jsonl")
     assert ev[3]["tile"] == "b" and ev[3]["blind"] is True and ev[3]["previous"] == "a"
     assert ev[5]["blind_for_s"] == pytest.approx(0.1)
-    assert ev[10]["node"] == "identification" and ev[10]["message"] == "fit residual high"
+    assert ev[9]["node"] == "identification" and ev[9]["message"] == "fit residual high"
 
 
 @pytest.mark.parametrize("event,result", [("left_workspace", RunResult.FAILED_LEFT_WORKSPACE),
