@@ -140,7 +140,7 @@ class _Run:
 
     def __init__(self, scenario: Scenario, out: Path, *, record: bool, nodes: Sequence[str], err: TextIO,
                  line: ProgressLine, stop: StopRequest, domain_id: int):
-        from .run_monitor import RunTracker
+        from .run_tracker import RunTracker
 
         self.scenario, self.out, self.record, self.nodes = scenario, out, record, tuple(nodes)
         self.err, self.line, self.stop, self.domain_id = err, line, stop, domain_id

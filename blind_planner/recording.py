@@ -80,28 +80,37 @@ class EventLog:
     as if it had the stamp of the event before it; ``run_end_decided`` and ``run_end`` are always last.
     """
 
-    def __init__(self, path: str | Path, sort_on_close: bool = True):
-        self.path = Path(path)
+    def __init__(self, path: str | Path | None, sort_on_close: bool = True):
+        self.path = None if path is None else Path(path)   # None: keep the events in memory only
         self.sort_on_close = sort_on_close
-        self._fh = open(self.path, "w", encoding="utf-8")
+        self._fh = None if self.path is None else open(self.path, "w", encoding="utf-8")
         self._lines: list[tuple[tuple, str]] = []
         self._last_stamp = -1
+        self._open = True
         self.count = 0
 
     def emit(self, event: str, stamp_ns: int | None, **fields: Any) -> dict:
         record = {"event": event, "stamp_ns": stamp_ns, "t": None if stamp_ns is None else stamp_ns / 1e9}
         record.update(_json_safe(fields))
-        if self._fh is not None:
+        if self._open:
             line = json.dumps(record, sort_keys=True, separators=(",", ":")) + "\n"
-            self._fh.write(line)
-            self._fh.flush()
+            if self._fh is not None:
+                self._fh.write(line)
+                self._fh.flush()
             if stamp_ns is not None:
                 self._last_stamp = stamp_ns
             self._lines.append((event_sort_key(record, self._last_stamp, self.count), line))
             self.count += 1
         return record
 
+    def records(self) -> list[dict]:
+        """The events so far, in the closed file's order."""
+        return [json.loads(line) for _, line in sorted(self._lines)]
+
     def close(self) -> None:
+        if not self._open:
+            return
+        self._open = False
         if self._fh is None:
             return
         self._fh.close()
@@ -122,12 +131,14 @@ class TrajectoryWriter:
     written, or later than :meth:`set_end`'s stamp, is ignored (and counted in ``late``).
     """
 
-    def __init__(self, path: str | Path, n: int, m: int, lag_steps: int = ROW_LAG_STEPS):
-        self.path = Path(path)
+    def __init__(self, path: str | Path | None, n: int, m: int, lag_steps: int = ROW_LAG_STEPS):
+        self.path = None if path is None else Path(path)   # None: count rows, write no file
         self.n, self.m, self.lag_steps = n, m, lag_steps
-        self._fh = open(self.path, "w", encoding="utf-8", newline="")
-        self._fh.write(",".join(columns(n, m)) + "\n")
-        self._fh.flush()
+        self._open = True
+        self._fh = None if self.path is None else open(self.path, "w", encoding="utf-8", newline="")
+        if self._fh is not None:
+            self._fh.write(",".join(columns(n, m)) + "\n")
+            self._fh.flush()
         self._rows: dict[int, dict[str, Any]] = {}
         self._pose_stamps: list[int] = []  # pending rows' pose stamps, ascending
         self._last_written: int | None = None
@@ -190,7 +201,7 @@ class TrajectoryWriter:
                 self._pose_stamps = self._pose_stamps[self._bisect_right(head):]
             self._last_written = head
             written += 1
-        if written:
+        if written and self._fh is not None:
             self._fh.flush()
         return written
 
@@ -207,16 +218,19 @@ class TrajectoryWriter:
         fields.append("" if obs is None else ("1" if obs else "0"))
         tile, mode = row.get("ctrl", (None, None))
         fields += [_cell(tile), _cell(mode)]
-        self._fh.write(",".join(fields) + "\n")
+        if self._fh is not None:
+            self._fh.write(",".join(fields) + "\n")
         self.rows_written += 1
 
     def close(self) -> None:
         """Write every remaining row and close the file."""
-        if self._fh is None:
+        if not self._open:
             return
         self.flush(force=True)
-        self._fh.close()
-        self._fh = None
+        self._open = False
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
 
 
 def _cell(value: Any) -> str:

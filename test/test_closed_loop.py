@@ -64,7 +64,43 @@ def test_in_process_cli_run_writes_its_files_even_when_it_fails(tmp_path):
     assert metrics["success"] is False and metrics["result"] == "timeout"
     rows = list(csv.DictReader(open(out / "trajectory.csv")))
     assert len(rows) == 7 and rows[0]["mode"] == "IDENTIFY"
-    assert (out / "events.jsonl").read_text().count("tile_entry") >= 1
+    events = [json.loads(line)["event"] for line in (out / "events.jsonl").read_text().splitlines()]
+    assert events[0] == "tile_entered" and events[-2:] == ["run_end_decided", "run_end"]
+
+
+def test_in_process_folder_keeps_rows_and_metrics_when_the_loop_raises(tmp_path, monkeypatch):
+    from blind_planner import closed_loop
+
+    calls = {"n": 0}
+    original = closed_loop.ControllerCore.step
+
+    def failing_step(self, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 5:
+            raise RuntimeError("controller bug")
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(closed_loop.ControllerCore, "step", failing_step)
+    out = tmp_path / "crash"
+    with pytest.raises(RuntimeError, match="controller bug"):
+        closed_loop.run_to_folder(Scenario.load("config/ci_small.yaml"), out)
+    import json
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["result"] == "interrupted" and "RuntimeError: controller bug" in metrics["failure_reason"]
+    lines = (out / "trajectory.csv").read_text().splitlines()
+    assert len(lines) == 1 + 5   # header, four complete steps and the pose of the step that raised
+    assert lines[-1].split(",")[-1] == "" and metrics["steps"] == 5
+
+
+def test_algorithms_and_the_in_process_loop_do_not_import_rclpy():
+    import subprocess
+    import sys
+
+    code = ("import sys, blind_planner.closed_loop, blind_planner.run_tracker, blind_planner.tools.ssp_benchmark; "
+            "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('rclpy', 'rosidl_runtime_py')); "
+            "print(bad); sys.exit(1 if bad else 0)")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
 
 
 def test_refit_while_driving_uses_the_driving_samples():

@@ -2,7 +2,8 @@
 
 Asserts success, that the gate really blinded the controller (no `pose` message inside the blind
 box, while the true trajectory went through it), that the route matches lambda = 1 (through the
-blind region), that the ROS run reproduces the in-process closed loop exactly, and that two
+blind region), that the ROS run reproduces the in-process closed loop exactly (trajectory.csv byte
+for byte, step metrics and events equal), and that two
 lockstep runs give byte-identical trajectory.csv files.
 """
 
@@ -16,8 +17,9 @@ import pytest
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
 
-from blind_planner.closed_loop import run_closed_loop
+from blind_planner.closed_loop import run_closed_loop, run_to_folder
 from blind_planner.config import Scenario
+from blind_planner.recording import read_events
 
 SCENARIO = "config/ci_small.yaml"
 pytestmark = pytest.mark.ros
@@ -67,17 +69,30 @@ def test_gate_blinded_the_controller(runs):
     assert len(measured) > 0 and not any(box.contains(p) for p in measured)
 
 
-def test_ros_run_matches_the_in_process_loop(runs):
+#: metrics.json fields that come from the steps (not from wall clocks, processes or message counts).
+STEP_METRICS = ("success", "result", "failure_reason", "traversal_time_s", "blind_time_s", "blind_steps",
+                "blind_tiles_entered", "blind_tiles_entered_source", "blind_region_entries", "tiles_visited",
+                "replans", "identified_tiles", "unintended_transitions", "status_errors", "final_error_m",
+                "final_position", "sim_time_s", "steps", "trajectory_rows")
+
+
+def test_ros_run_matches_the_in_process_loop(runs, tmp_path):
     base, _, _ = runs
-    reference = run_closed_loop(Scenario.load(SCENARIO))
+    outcome = run_to_folder(Scenario.load(SCENARIO), tmp_path / "in_process")
+    reference = outcome.metrics
+    assert (base / "a" / "trajectory.csv").read_bytes() == (tmp_path / "in_process" / "trajectory.csv").read_bytes()
+    ros = json.loads((base / "a" / "metrics.json").read_text())
+    assert {k: ros[k] for k in STEP_METRICS} == {k: reference[k] for k in STEP_METRICS}
+    assert reference["mode_of_run"] == "in_process" and reference["identified_tiles"] >= 2
     with open(base / "a" / "trajectory.csv") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == len(reference.rows)
-    for row, ref in zip(rows, reference.rows):
-        assert float(row["x1"]) == ref.x[0] and float(row["x2"]) == ref.x[1]
-        assert float(row["u1"]) == ref.u[0] and float(row["u2"]) == ref.u[1]
-        assert row["mode"] == ref.mode
-        assert (row["observed"] == "1") == ref.observed
+    assert len(rows) == reference["steps"] > 50 and {r["mode"] for r in rows} >= {"IDENTIFY", "BLIND_OPEN_LOOP"}
+    ros_events = [(e["event"], e["stamp_ns"]) for e in read_events(base / "a" / "events.jsonl")]
+    local_events = [(e["event"], e["stamp_ns"]) for e in read_events(tmp_path / "in_process" / "events.jsonl")]
+    # Only the ROS run has a goal message (the orchestrator publishes it, the planner accepts it at step 0);
+    # the in-process planner starts from the scenario's target. Everything else is the same.
+    assert ros_events[0] == ("goal_published", None) and ("goal_accepted", 0) in ros_events
+    assert [e for e in ros_events if e[0] not in ("goal_published", "goal_accepted")] == local_events
 
 
 def test_two_lockstep_runs_are_identical(runs):

@@ -21,7 +21,8 @@ from blind_planner.config import Scenario
 from blind_planner.nodes import common as c
 from blind_planner.recording import read_bag_counts, read_events, read_trajectory
 from blind_planner.results import RunResult
-from blind_planner.run_monitor import RunMonitor, RunTracker
+from blind_planner.run_monitor import RunMonitor
+from blind_planner.run_tracker import RunTracker
 from msg_adapters import encode_json, input_to_twist, state_to_pose
 from msg_adapters.stamps import ns_to_stamp
 
