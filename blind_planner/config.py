@@ -48,7 +48,9 @@ DEFAULTS: dict[str, Any] = {
     "reachability": {"exit_margin": 0.05, "side_margin": 0.05, "bounds_reference": "intersection"},
     "identification": {"min_samples": 6, "excitation_amplitude": 1.0, "max_condition": 1.0e3,
                        "refit_while_driving": False},
-    "control": {"rate_hz": 20.0, "blind_watchdog_s": 30.0},
+    # max_dropout_steps: consecutive missing poses in observed tiles bridged by dead reckoning
+    # (blind_planner.dropout); 0 = every missing pose is sight loss.
+    "control": {"rate_hz": 20.0, "blind_watchdog_s": 30.0, "max_dropout_steps": 0},
     "sim": {
         "lockstep": True,
         "real_time_factor": 0.0,
@@ -77,7 +79,8 @@ _POSITIVE = ("target_tolerance", "partition.coarse_size", "partition.h_min", "ex
              "identification.max_condition")
 _NON_NEGATIVE = ("lipschitz.L_df", "lipschitz.L_g", "risk.lambda", "sim.real_time_factor", "gate.noise_std",
                  "reachability.exit_margin", "reachability.side_margin")
-_INTEGERS = ("risk.n_samples", "risk.seed", "sim.seed", "gate.seed", "identification.min_samples")
+_INTEGERS = ("risk.n_samples", "risk.seed", "sim.seed", "gate.seed", "identification.min_samples",
+             "control.max_dropout_steps")
 _AT_LEAST = {"identification.min_samples": 3}
 _BOOLS = ("sim.lockstep", "sim.gui", "identification.refit_while_driving")
 

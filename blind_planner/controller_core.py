@@ -15,6 +15,14 @@ the mode. Modes:
 * ``FINAL_APPROACH`` — in the target tile: drive into the tolerance ball with the identified model.
 * ``DONE`` — inside the tolerance ball: hold position (drift-cancelling input).
 * ``HOLD`` — no usable policy action yet: hold position.
+
+Short dropouts (``control.max_dropout_steps``, :mod:`blind_planner.dropout`): a missing pose in an
+observed tile that the tracker classes as a dropout is not sight loss. The mode and tile are kept
+and the mode's law is applied to the dead-reckoned state (``IDENTIFY`` repeats the last command, or
+plays the excitation input if one is supplied); events ``dropout`` (first missing step of a gap)
+and ``dropout_recovered`` (pose back, with the gap length). A gap that stops being a dropout
+becomes sight loss from that step on, with the blind schedule predicted from the dead-reckoned
+state.
 """
 
 from __future__ import annotations
@@ -27,6 +35,7 @@ from scipy.optimize import lsq_linear
 
 from .abstraction import Abstraction, Policy
 from .config import Scenario
+from .dropout import DropoutTracker
 from .geometry import Box, interpolate_vertex_values
 from .models import AffineModel
 
@@ -79,6 +88,7 @@ class ControllerCore:
         self.expected_exit_tile: int | None = None
         self.blind_since_ns: int | None = None
         self.nominal_state: np.ndarray | None = None
+        self.dropouts = DropoutTracker(int(scenario["control.max_dropout_steps"]), self.dt)
 
     # -- helpers -------------------------------------------------------------------------------
     def _hold(self, model: AffineModel | None, x) -> np.ndarray:
@@ -107,9 +117,17 @@ class ControllerCore:
         events: list[dict] = []
         prev_mode = self.mode
         if x is not None:
-            out = self._observed_step(t_ns, np.asarray(x, dtype=float), abstraction, policy, excitation_u, events)
+            x = np.asarray(x, dtype=float)
+            gap = self.dropouts.observed(x, abstraction)
+            if gap:
+                events.append({"event": "dropout_recovered", "steps": gap})
+            out = self._observed_step(t_ns, x, abstraction, policy, excitation_u, events)
+        elif self.dropouts.missing(self.last_u):
+            out = self._dropout_step(abstraction, policy, excitation_u, events)
         else:
-            out = self._blind_step(t_ns, abstraction, policy, events)
+            # Sight loss; after a dropout, the blind logic predicts from the dead-reckoned state.
+            base = self.dropouts.state if self.dropouts.gap > 1 else None
+            out = self._blind_step(t_ns, abstraction, policy, events, base)
         out.u = np.clip(out.u, self.input_box.lo, self.input_box.hi)
         self.last_u = out.u
         self.mode = out.mode
@@ -165,11 +183,36 @@ class ControllerCore:
                                          tile, blind)
         return ControlOutput(self._hold(model, x), Mode.HOLD, tile, blind)
 
-    def _blind_step(self, t_ns, abstraction, policy, events) -> ControlOutput:
+    def _dropout_step(self, abstraction, policy, excitation_u, events) -> ControlOutput:
+        """A dropout step: keep the mode and tile, apply the mode's law to the dead-reckoned state."""
+        if self.dropouts.gap == 1:
+            events.append({"event": "dropout", "steps": 1})
+        x, tile, model = self.dropouts.state, self.last_tile, self.dropouts.model
+        mode = self.mode
+        u = self.last_u
+        if mode is Mode.IDENTIFY:
+            if excitation_u is not None:
+                u = np.asarray(excitation_u, dtype=float)
+        elif mode is Mode.REACH:
+            info = abstraction.tiles.get(tile) if abstraction is not None else None
+            action = policy.actions.get(tile) if policy is not None else None
+            for a in (info.observed_actions if info is not None and action is not None else []):
+                if (a.facet, a.successor) == action and a.vertex_controls is not None:
+                    u = interpolate_vertex_values(info.box, a.vertex_controls, x)
+                    break
+        elif mode is Mode.FINAL_APPROACH and model is not None:
+            goal = self.target if policy is None or policy.goal is None else np.asarray(policy.goal, dtype=float)
+            u = self._final_approach(model, x, goal)
+        elif mode in (Mode.DONE, Mode.HOLD):
+            u = self._hold(model or self.last_model, x)
+        return ControlOutput(np.asarray(u, dtype=float), mode, tile, False)
+
+    def _blind_step(self, t_ns, abstraction, policy, events, base: np.ndarray | None = None) -> ControlOutput:
+        """Sight loss; ``base``: the state at the previous step (default the last measured pose)."""
         if self.blind_since_ns is None:
             self.blind_since_ns = t_ns
             events.append({"event": "sight_lost"})
-            entry = self.last_x
+            entry = self.last_x if base is None else base
             if entry is not None and self.last_model is not None:
                 # One step of the last identified model: the state at the first blind sample.
                 entry = entry + self.dt * self.last_model.velocity(entry, self.last_u)

@@ -21,6 +21,13 @@ leave the start tile before the fit is ready. That identifier then keeps going a
 boundary until it is ready and its model is assigned to the tile where it started. Later ones have
 a prior (drift cancelled from the first step); if the robot still leaves the tile, the identifier
 is dropped and the new tile gets its own.
+
+Short dropouts (``control.max_dropout_steps``, :mod:`blind_planner.dropout`): a missing pose that
+the tracker classes as a dropout is not sight loss. The identifier (and the driving-phase one) is
+kept and the tile unchanged; no refinement, tile change or refit happens on a missing pose; the
+sample pairs spanning the gap are skipped (a sample needs both measured poses one period apart,
+:func:`~blind_planner.identification.finite_difference_samples`); no excitation is proposed, so
+the controller repeats its last command.
 """
 
 from __future__ import annotations
@@ -32,6 +39,7 @@ import numpy as np
 from .abstraction import Abstraction
 from .abstraction_builder import AbstractionBuilder
 from .config import Scenario
+from .dropout import DropoutTracker
 from .identification import OnlineIdentifier
 
 
@@ -61,6 +69,7 @@ class IdentificationCore:
         self.driving: OnlineIdentifier | None = None      # keeps gathering samples after identification
         self.driving_tile: int | None = None
         self.driving_samples_at_fit = 0
+        self.dropouts = DropoutTracker(int(scenario["control.max_dropout_steps"]), self.dt)
 
     def _start_identifier(self, tile: int) -> None:
         box = self.builder.partition.box(tile)
@@ -87,6 +96,8 @@ class IdentificationCore:
         t = t_ns * 1e-9
         events: list[dict] = []
         rebuild = self.abstraction is None
+        # A missing pose is either a short dropout (identifier and tile kept) or sight loss.
+        dropout = x is None and self.dropouts.missing(u_prev)
         # 1. The previous step's sample is complete now that u_prev is known.
         if self.driving is not None and self.last is not None and u_prev is not None:
             self.driving.add(self.last[0], self.last[1], u_prev)
@@ -104,7 +115,8 @@ class IdentificationCore:
                 self.identifier = None
                 rebuild = True
         # 1b. Leaving the tile (or sight): refit it on every sample gathered there (paper §III-A).
-        if self.driving is not None and (x is None or self.builder.partition.locate(x) != self.driving_tile):
+        if self.driving is not None and not dropout and (
+                x is None or self.builder.partition.locate(x) != self.driving_tile):
             rebuild = self._finish_refit(events) or rebuild
         # 2. Tile entry with a pose: refine and maybe start identifying.
         if x is not None:
@@ -124,7 +136,7 @@ class IdentificationCore:
             if (self.identifier is None and tile not in self.builder.models
                     and not self.builder.partition.is_blind(tile)):
                 self._start_identifier(tile)
-        else:
+        elif not dropout:
             self.tile = None
         abstraction = None
         if rebuild:
@@ -136,7 +148,9 @@ class IdentificationCore:
         if self.identifier is not None and x is not None:
             excitation = self.identifier.next_input(x, t)
         self.last = (t, None if x is None else np.asarray(x, dtype=float))
-        if self.identifier is not None and x is None:
+        if self.identifier is not None and x is None and not dropout:
             # Sight lost while identifying: drop this identifier (its samples stop here).
             self.identifier = None
+        if x is not None:
+            self.dropouts.observed(x, self.abstraction)
         return IdentificationOutput(abstraction, excitation, self.tile, events)

@@ -53,7 +53,7 @@ def _json_safe(value: Any) -> Any:
 #: last thing that happened); the run's end always comes last (see :class:`EventLog`).
 EVENT_ORDER = {
     "sight_lost": 0, "sight_regained": 0,
-    "tile_entered": 1, "mode_changed": 1,
+    "tile_entered": 1, "mode_changed": 1, "dropout": 1, "dropout_recovered": 1,
     "target_reached": 3,
     "node_died": 4,
 }

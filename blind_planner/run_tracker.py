@@ -45,6 +45,8 @@ class RunTracker:
             self.out_dir.mkdir(parents=True, exist_ok=True)
         self.n, self.m = scenario.n, scenario.m
         self.target = scenario.target
+        #: (first step stamp, goal) in stamp order: success and final error follow the planner's goals
+        self._goals: list[tuple[int, np.ndarray]] = [(0, scenario.target)]
         self.tolerance = float(scenario["target_tolerance"])
         self.blind_boxes = scenario.blind_regions
         self.dt_ns = scenario.period_ns
@@ -75,6 +77,7 @@ class RunTracker:
         self.blind_box_entries = 0
         self.replans = 0
         self.identified_tiles = 0
+        self.dropouts = 0
         self.unintended_transitions = 0
         self.status_errors = 0
         self.rejected_messages = 0
@@ -106,6 +109,14 @@ class RunTracker:
 
     # -- per-step streams -------------------------------------------------------------------
 
+    def target_at(self, stamp: int) -> np.ndarray:
+        """The goal in effect at step ``stamp`` (the scenario's target until an accepted goal holds)."""
+        goal = self._goals[0][1]
+        for first, g in self._goals:
+            if first <= stamp:
+                goal = g
+        return goal
+
     def on_clock(self, stamp: int) -> None:
         """Latest sim time seen (/clock or a pose): the time of events that carry no stamp."""
         if self.sim_now is None or stamp > self.sim_now:
@@ -128,7 +139,7 @@ class RunTracker:
         self._in_blind_box = inside
         if self.ended:
             return
-        if float(np.linalg.norm(x - self.target)) <= self.tolerance:
+        if float(np.linalg.norm(x - self.target_at(stamp))) <= self.tolerance:
             self.success_stamp = stamp
             self.events.emit("target_reached", stamp, position=x.tolist())
             self.end(RunResult.SUCCEEDED, stamp=stamp)
@@ -198,13 +209,18 @@ class RunTracker:
             except (TypeError, ValueError):
                 goal = np.zeros(0)
             if goal.shape == self.target.shape and np.all(np.isfinite(goal)):
-                self.target = goal     # success and final error follow the planner's goal
+                self._goals.append((stamp or 0, goal))
+                self._goals.sort(key=lambda e: e[0])   # stable: of two goals for one step the later wins
+                self.target = self._goals[-1][1]
                 self.events.emit("goal_accepted", stamp, node=node, goal=goal.tolist())
         if event == "replanned":
             self.replans += 1
             self.events.emit("replanned", stamp, node=node, message=message, **extra)
         elif event == "tile_identified":
             self.identified_tiles += 1
+        elif event in ("dropout", "dropout_recovered"):   # short pose gaps bridged by dead reckoning
+            self.dropouts += event == "dropout"
+            self.events.emit(event, stamp, node=node, **extra)
         elif event == "unintended_transition":
             self.unintended_transitions += 1
             self.events.emit("unintended_transition", stamp, node=node, message=message, **extra)
@@ -261,10 +277,11 @@ class RunTracker:
             "tiles_visited": dedupe_consecutive(self.tiles_visited),
             "replans": self.replans,
             "identified_tiles": self.identified_tiles,
+            "dropouts": self.dropouts,
             "unintended_transitions": self.unintended_transitions,
             "status_errors": self.status_errors,
             "rejected_messages": self.rejected_messages,
-            "final_error_m": None if last is None else float(np.linalg.norm(last[1] - self.target)),
+            "final_error_m": None if last is None else float(np.linalg.norm(last[1] - self.target_at(last[0]))),
             "final_position": None if last is None else last[1].tolist(),
             "sim_time_s": None if last is None else last[0] / 1e9,
             "sim_elapsed_s": sim_elapsed,

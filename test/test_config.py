@@ -62,6 +62,10 @@ def test_case_study_loads_with_defaults():
         (lambda r: r["sim"].update(lockstep=False), "sim.lockstep", "real_time_factor > 0"),
         (lambda r: r.update(reachability={"exit_margin": 0}), "reachability.exit_margin", "positive"),
         (lambda r: r.update(identification={"min_samples": 1}), "identification.min_samples", "at least 3"),
+        (lambda r: r["control"].update(max_dropout_steps=-1), "control.max_dropout_steps", "non-negative integer"),
+        (lambda r: r["control"].update(max_dropout_steps=1.5), "control.max_dropout_steps", "non-negative integer"),
+        (lambda r: r["control"].update(max_dropout_steps="3"), "control.max_dropout_steps", "non-negative integer"),
+        (lambda r: r["control"].update(max_dropout_steps=True), "control.max_dropout_steps", "non-negative integer"),
     ],
 )
 def test_each_error_names_its_key(mutate, key, words):
