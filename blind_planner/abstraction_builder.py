@@ -84,7 +84,8 @@ class AbstractionBuilder:
         self.partition = Partition.coarse(scenario.workspace, float(scenario["partition.coarse_size"]),
                                           self.blind_boxes)
         self.partition.refine_regions(self.blind_boxes, self.h_min)
-        self.partition.refine_segment(scenario.start, scenario.target, self.h_min)
+        self.target = scenario.target   # the goal the partition is refined toward (set_target changes it)
+        self.partition.refine_segment(scenario.start, self.target, self.h_min)
         self.models: dict[int, AffineModel] = {}
         self.version = 0
         #: (tile, facet) -> (reference distance, result, reference tile id, reference model)
@@ -104,13 +105,18 @@ class AbstractionBuilder:
         self.dt = scenario.dt
 
     # ------------------------------------------------------------------ updates
+    def set_target(self, goal, x) -> bool:
+        """A new goal: refine along the segment from ``x`` (last known position) to it; True if tiles changed."""
+        self.target = np.asarray(goal, dtype=float).copy()
+        return self.refine_toward_target(x)
+
     def refine_toward_target(self, x) -> bool:
         """Refine along the segment from ``x`` to the target (paper §III-B); True if tiles changed.
 
         Children of an identified tile inherit its model, re-centred (no data are thrown away).
         """
         before = self.partition.version
-        created = self.partition.refine_segment(np.asarray(x, dtype=float), self.s.target, self.h_min)
+        created = self.partition.refine_segment(np.asarray(x, dtype=float), self.target, self.h_min)
         for tid in created:
             parent = self.partition.parent_of(tid)
             while parent is not None and parent not in self.models:
@@ -213,7 +219,7 @@ class AbstractionBuilder:
             self._blind_tile(infos[t], stats)
         stats.wall_time_s = time.perf_counter() - t0
         self.stats = stats
-        target_tile = p.locate(self.s.target)
+        target_tile = p.locate(self.target)
         return Abstraction(self.version, stamp_ns, infos, target_tile, p.version)
 
     def _facet_larger(self, tile: int, k: int, nbr: int) -> bool:

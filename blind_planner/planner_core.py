@@ -15,6 +15,7 @@ import numpy as np
 from . import transition_system as ts
 from .abstraction import FAILURE, Abstraction, Policy
 from .config import Scenario
+from .goals import GoalSchedule, ScheduledGoal, goal_problem
 
 #: Longest nominal route followed when publishing the plan (guards against policy cycles).
 MAX_ROUTE = 512
@@ -52,6 +53,8 @@ class PlannerCore:
         self.failure_cost = float(scenario["risk.failure_cost"])
         self.goal = scenario.target
         self._goal_changed = False
+        self.goals = GoalSchedule()
+        self.next_step_ns = 0
         self.workspace = scenario.workspace
         self.blind_regions = scenario.blind_regions
         self.policy: Policy | None = None
@@ -60,29 +63,35 @@ class PlannerCore:
         self.last_solution = None
 
     def set_goal(self, goal) -> str | None:
-        """Accept a new goal (replanned at the next step), or return why it is rejected.
+        """Accept a new goal now (replanned at the next step), or return why it is rejected.
 
-        Rejected: a wrong dimension, outside the workspace, or inside a blind region (no pose there
-        to confirm arrival, the paper's Assumption 3). The policy carries the goal, so the
-        controller's final approach follows it; the partition keeps being refined toward the
-        scenario's target.
+        Rejected: see :func:`blind_planner.goals.goal_problem`. The policy carries the goal, so the
+        controller's final approach follows it.
         """
+        reason = goal_problem(goal, self.workspace, self.blind_regions)
+        if reason is not None:
+            return reason
         goal = np.asarray(goal, dtype=float)
-        if goal.shape != self.s.target.shape:
-            return f"goal has dimension {goal.shape[0]}, the workspace {self.s.target.shape[0]}"
-        if not np.all(np.isfinite(goal)):
-            return f"goal {goal.tolist()} is not finite"
-        if not self.workspace.contains(goal):
-            return f"goal {goal.tolist()} is outside the workspace {self.workspace.bounds()}"
-        for i, b in enumerate(self.blind_regions):
-            if b.contains(goal):
-                return f"goal {goal.tolist()} lies in blind region {i} {b.bounds()} (no pose there to confirm arrival)"
         if not np.array_equal(goal, self.goal):
             self.goal = goal
             self._goal_changed = True
         return None
 
+    def request_goal(self, goal, stamp_ns: int = 0) -> tuple[str | None, ScheduledGoal | None]:
+        """Queue a goal from ``goal_pose`` stamped ``stamp_ns`` (rules in :mod:`blind_planner.goals`).
+
+        Returns (why it is rejected, None) or (None, when it takes effect).
+        """
+        reason = goal_problem(goal, self.workspace, self.blind_regions)
+        if reason is not None:
+            return reason, None
+        return None, self.goals.offer(goal, stamp_ns, self.next_step_ns)
+
     def step(self, t_ns: int, x, abstraction: Abstraction | None, new_abstraction: bool) -> PlanOutput:
+        self.next_step_ns = t_ns + self.s.period_ns
+        due = self.goals.due(t_ns)
+        if due is not None:
+            self.set_goal(due.goal)
         if abstraction is None:
             return PlanOutput(None)
         events: list[dict] = []

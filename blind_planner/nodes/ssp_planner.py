@@ -7,9 +7,10 @@ with a pose and on each new abstraction, then publishes the policy
 centres and facet midpoints), tile markers, and its tick ``blind_planner/planner_tick``
 ``{stamp_ns, policy_version}``. A goal on ``goal_pose`` is checked (outside the workspace or in a
 blind region: rejected with a logged reason and a status ``event: goal_rejected``, not planned);
-an accepted goal (status ``goal_accepted``) is planned for from the step being processed when it
-arrives, and the policy carries it to the controller. (In lockstep a goal sent before the run starts
-keeps the run deterministic; one sent mid-run takes effect at a wall-clock-dependent step.)
+an accepted goal (status ``goal_accepted`` with the step it holds from) is planned for from the
+step its header stamp names (stamp 0: the next step; see :mod:`blind_planner.goals`), and the policy
+carries it to the controller. A stamped goal sent ahead of its time keeps a lockstep run
+deterministic.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from visualization_msgs.msg import MarkerArray
 
 from msg_adapters import encode_json, pose_to_state, route_to_path
 from msg_adapters.markers import abstraction_markers
+from msg_adapters.stamps import stamp_to_ns
 
 from ..errors import MessageError
 from ..planner_core import PlannerCore
@@ -70,13 +72,20 @@ class SspPlanner(StepNode, Node):
             self.get_logger().error(f"rejected goal: {exc}")
             self.publish_status("warn", event="goal_rejected", reason=str(exc))
             return
-        reason = self.core.set_goal(goal)
+        reason, scheduled = self.core.request_goal(goal, stamp_to_ns(msg.header.stamp))
         if reason is not None:
             self.get_logger().error(f"rejected goal {goal.tolist()}: {reason}")
             self.publish_status("warn", event="goal_rejected", reason=reason, goal=goal.tolist())
+            return
+        at = scheduled.effective_ns / 1e9
+        if scheduled.late:
+            self.get_logger().warning(f"goal {goal.tolist()} stamped t = {scheduled.requested_ns / 1e9:g} s arrived "
+                                      f"late; it holds from step t = {at:g} s")
         else:
-            self.get_logger().info(f"goal set to {goal.tolist()}")
-            self.publish_status("ok", event="goal_accepted", goal=goal.tolist(), stamp_ns=self.next_stamp)
+            self.get_logger().info(f"goal {goal.tolist()} holds from step t = {at:g} s")
+        self.publish_status("warn" if scheduled.late else "ok", event="goal_accepted", goal=goal.tolist(),
+                            stamp_ns=scheduled.effective_ns, requested_ns=scheduled.requested_ns,
+                            late=scheduled.late)
 
     def _on_tick(self, msg: String) -> None:
         d = self.decode_tick(msg, IDENTIFICATION_TICK, ("observed", "abstraction_version"))

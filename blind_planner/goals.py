@@ -1,0 +1,85 @@
+"""Goals at run time: which goals are valid, and at which control step a goal takes effect.
+
+A goal arrives on ``goal_pose`` (geometry_msgs/PoseStamped). Its header stamp says when it takes
+effect, so that a lockstep run with goal changes is a function of its scenario, not of when the
+message happened to arrive:
+
+* stamp 0 (unset): at the next step the node processes (wall-clock dependent mid-run, but the
+  orchestrator publishes the scenario's target before step 0 is processed);
+* stamp t > 0 (sim time): at the first step with stamp >= t. A goal whose time has already
+  passed when it arrives takes effect at the next step and is reported as late.
+
+The identification node (partition refinement toward the goal, paper §III-B) and the planner
+(goal tile of the SSP, paper §IV-C) apply the same rule, so they switch at the same step.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from .geometry import Box
+
+
+def goal_problem(goal, workspace: Box, blind_regions: Sequence[Box]) -> str | None:
+    """Why ``goal`` (shape ``(n,)``) cannot be planned for, or None when it can.
+
+    Rejected: a wrong dimension, non-finite, outside the workspace, or inside a blind region (no
+    pose there to confirm arrival, the paper's Assumption 3).
+    """
+    goal = np.asarray(goal, dtype=float)
+    n = workspace.lo.shape[0]
+    if goal.shape != (n,):
+        return f"goal has shape {goal.shape}, the workspace dimension is {n}"
+    if not np.all(np.isfinite(goal)):
+        return f"goal {goal.tolist()} is not finite"
+    if not workspace.contains(goal):
+        return f"goal {goal.tolist()} is outside the workspace {workspace.bounds()}"
+    for i, b in enumerate(blind_regions):
+        if b.contains(goal):
+            return f"goal {goal.tolist()} lies in blind region {i} {b.bounds()} (no pose there to confirm arrival)"
+    return None
+
+
+@dataclass(frozen=True)
+class ScheduledGoal:
+    """A valid goal and the step stamp (ns) from which it holds."""
+
+    goal: np.ndarray
+    effective_ns: int
+    requested_ns: int
+    late: bool
+
+
+class GoalSchedule:
+    """Pending goals of one node, released at their step (see the module docstring)."""
+
+    def __init__(self) -> None:
+        self._pending: list[tuple[int, int, ScheduledGoal]] = []
+        self._arrivals = 0
+
+    def offer(self, goal, stamp_ns: int, next_step_ns: int) -> ScheduledGoal:
+        """Queue a (validated) goal stamped ``stamp_ns``; ``next_step_ns`` is the node's next step."""
+        stamp_ns, next_step_ns = int(stamp_ns), int(next_step_ns)
+        if stamp_ns < 0:
+            raise ValueError(f"goal stamp must be >= 0 ns, got {stamp_ns}")
+        late = 0 < stamp_ns < next_step_ns
+        effective = stamp_ns if stamp_ns >= next_step_ns else next_step_ns
+        item = ScheduledGoal(np.asarray(goal, dtype=float).copy(), effective, stamp_ns, late)
+        self._pending.append((effective, self._arrivals, item))
+        self._arrivals += 1
+        self._pending.sort(key=lambda e: (e[0], e[1]))
+        return item
+
+    def due(self, step_ns: int) -> ScheduledGoal | None:
+        """The goal that holds from step ``step_ns`` on, if one became due; removes what it passes."""
+        due = [e for e in self._pending if e[0] <= step_ns]
+        if not due:
+            return None
+        self._pending = [e for e in self._pending if e[0] > step_ns]
+        return due[-1][2]
+
+    def __len__(self) -> int:
+        return len(self._pending)

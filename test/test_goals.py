@@ -1,0 +1,88 @@
+"""Run-time goals: validation, the step a stamped goal takes effect, and who follows it."""
+
+import numpy as np
+import pytest
+
+from blind_planner.abstraction_builder import AbstractionBuilder
+from blind_planner.config import Scenario
+from blind_planner.geometry import Box
+from blind_planner.goals import GoalSchedule, goal_problem
+from blind_planner.planner_core import PlannerCore
+from blind_planner.run_tracker import RunTracker
+
+DT = 50_000_000
+WORKSPACE = Box.from_bounds([[-4.0, 4.0], [-4.0, 4.0]])
+BLIND = [Box.from_bounds([[0.0, 1.0], [-1.0, 1.0]])]
+
+
+@pytest.mark.parametrize("goal, words", [
+    ([1.0, 2.0, 3.0], "shape (3,)"), ([np.nan, 0.0], "not finite"), ([5.0, 0.0], "outside the workspace"),
+    ([0.5, 0.0], "blind region 0"),
+])
+def test_goal_problem_names_what_is_wrong(goal, words):
+    assert words in goal_problem(goal, WORKSPACE, BLIND)
+
+
+def test_goal_problem_accepts_a_goal_on_the_workspace_boundary():
+    assert goal_problem([4.0, -4.0], WORKSPACE, BLIND) is None
+
+
+def test_schedule_releases_each_goal_at_its_step():
+    s = GoalSchedule()
+    a = s.offer([1.0, 1.0], 5 * DT, next_step_ns=2 * DT)        # ahead of time
+    b = s.offer([2.0, 2.0], 0, next_step_ns=2 * DT)             # unstamped: the next step
+    c = s.offer([3.0, 3.0], 1 * DT, next_step_ns=2 * DT)        # its step has passed: late
+    assert (a.effective_ns, a.late) == (5 * DT, False)
+    assert (b.effective_ns, b.late) == (2 * DT, False) and (c.effective_ns, c.late) == (2 * DT, True)
+    assert s.due(1 * DT) is None
+    got = s.due(2 * DT)      # b and c both hold from step 2: the later arrival wins
+    assert got.goal.tolist() == [3.0, 3.0] and len(s) == 1
+    assert s.due(4 * DT) is None and s.due(7 * DT).goal.tolist() == [1.0, 1.0] and len(s) == 0
+    with pytest.raises(ValueError, match=">= 0"):
+        s.offer([0.0, 0.0], -1, 0)
+
+
+def test_planner_switches_goal_at_the_stamped_step():
+    scenario = Scenario.load("config/ci_small.yaml")
+    planner = PlannerCore(scenario)
+    reason, _ = planner.request_goal([0.5, 0.0], 0)
+    assert "blind region" in reason
+    goal = [-3.0, -2.5]
+    reason, sched = planner.request_goal(goal, 3 * DT)
+    assert reason is None and sched.effective_ns == 3 * DT
+    for k in range(3):
+        planner.step(k * DT, None, None, False)
+        assert planner.goal.tolist() == scenario.target.tolist()
+    planner.step(3 * DT, None, None, False)
+    assert planner.goal.tolist() == goal
+
+
+def test_builder_refines_toward_a_new_goal_and_reports_its_tile():
+    scenario = Scenario.load("config/ci_small.yaml")
+    builder = AbstractionBuilder(scenario)
+    h_min = float(scenario["partition.h_min"])
+    start = scenario.start
+    goal = np.array([scenario.workspace.lo[0] + 0.3, scenario.workspace.hi[1] - 0.3])
+    assert goal_problem(goal, scenario.workspace, scenario.blind_regions) is None
+    assert builder.set_target(goal, start)
+    for lam in np.linspace(0.0, 1.0, 41):     # every tile on the segment to the new goal is refined
+        tile = builder.partition.locate(start + lam * (goal - start))
+        assert np.all(builder.partition.box(tile).size <= h_min + 1e-9)
+    abstraction = builder.build(0)
+    assert abstraction.target_tile == builder.partition.locate(goal)
+
+
+def test_tracker_follows_each_goal_from_its_step(tmp_path):
+    scenario = Scenario.load("config/ci_small.yaml")
+    tracker = RunTracker(scenario, None)
+    new_goal = np.array([-3.0, -2.5])
+    tracker.on_status({"node": "ssp_planner", "event": "goal_accepted", "goal": new_goal.tolist(),
+                       "stamp_ns": 2 * DT})
+    tracker.on_pose(0, scenario.start)
+    tracker.on_pose(1 * DT, new_goal)        # at the new goal before it holds: not a success
+    assert not tracker.ended and tracker.target_at(1 * DT).tolist() == scenario.target.tolist()
+    tracker.on_pose(2 * DT, new_goal)
+    assert tracker.ended and tracker.result.value == "succeeded"
+    m = tracker.close()
+    assert m["final_error_m"] == 0.0
+    assert not (tmp_path / "events.jsonl").exists()     # no run folder: nothing written
