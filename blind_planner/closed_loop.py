@@ -18,6 +18,7 @@ import numpy as np
 from .config import Scenario
 from .controller_core import ControllerCore, Mode
 from .gate_core import GateCore
+from .identification_core import STATUS_EVENTS as IDENTIFICATION_STATUS_EVENTS
 from .identification_core import IdentificationCore
 from .planner_core import PlannerCore
 from .recording import write_json_atomic
@@ -45,9 +46,6 @@ class ClosedLoopResult:
     metrics: dict = field(default_factory=dict)
 
 
-#: What each node publishes as status from its core's events (the in-process loop feeds the run
-#: tracker exactly what the ROS run's monitor would receive).
-_IDENTIFICATION_STATUS_EVENTS = ("tile_identified", "abstraction")
 
 
 def _status(node: str, stamp: int, event: dict, level: str = "ok", **extra) -> dict:
@@ -80,6 +78,12 @@ def run_closed_loop(scenario: Scenario, max_steps: int | None = None, progress=N
         k_max = min(k_max, max_steps)
     rows: list[StepRecord] = []
     events: list[dict] = []
+    for stamp, goal in scenario.goal_changes:   # what the orchestrator publishes on goal_pose, stamped
+        ident.request_goal(goal, stamp)
+        _, scheduled = planner.request_goal(goal, stamp)
+        tracker.on_status(_status("ssp_planner", scheduled.effective_ns,
+                                  {"event": "goal_accepted", "goal": goal.tolist(),
+                                   "requested_ns": scheduled.requested_ns, "late": scheduled.late}))
     u_prev = None
     abstraction = policy = None
     sim = None
@@ -111,7 +115,7 @@ def run_closed_loop(scenario: Scenario, max_steps: int | None = None, progress=N
             tracker.on_controller_state(t_ns, out.tile, out.mode.value, bool(out.tile_blind))
             tracker.on_cmd(t_ns, out.u)
             for e in io.events:
-                if e.get("event") in _IDENTIFICATION_STATUS_EVENTS:
+                if e.get("event") in IDENTIFICATION_STATUS_EVENTS:
                     tracker.on_status(_status("identification", t_ns, e))
             for e in plan.events:
                 tracker.on_status(_status("ssp_planner", t_ns, e, "error" if e.get("event") == "no_policy" else "ok"))

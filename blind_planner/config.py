@@ -24,6 +24,7 @@ import yaml
 
 from .errors import ConfigError
 from .geometry import Box
+from .goals import goal_problem
 
 SCHEMA_VERSION = 1
 
@@ -33,6 +34,9 @@ DEFAULTS: dict[str, Any] = {
     "dynamics": "case_study",
     "lipschitz": {"L_df": 0.045, "L_g": 0.03},
     "blind_regions": [],
+    # Goal changes during the run: [{at_s: sim time, goal: [x1..xn]}]; each holds from the first step
+    # at or after at_s (published on goal_pose stamped at_s; blind_planner.goals).
+    "goal_changes": [],
     "target_tolerance": 0.2,
     "partition": {"coarse_size": 4.0, "h_min": 1.0},
     "exploration": {"C_u": 8.0, "beta_u": 0.4, "p_prior": 0.5},
@@ -65,6 +69,8 @@ DEFAULTS: dict[str, Any] = {
 }
 
 REQUIRED = ("workspace", "input_bounds", "start", "target")
+#: goal_pose's history depth (nodes.common.GOAL_DEPTH) minus the target.
+MAX_GOAL_CHANGES = 63
 
 _ENUMS = {
     "risk.estimator": ("rollout", "paper"),
@@ -156,6 +162,34 @@ def _check_point(value: Any, path: str, n: int, problems: list) -> np.ndarray | 
     return np.asarray(value, dtype=float)
 
 
+def _check_goal_changes(changes: Any, n: int, ws: np.ndarray, blind: list[np.ndarray], sc: dict,
+                        problems: list) -> None:
+    """``goal_changes``: a list of {at_s, goal}; each goal valid like ``target``, at_s within the run."""
+    if not isinstance(changes, list):
+        problems.append(("goal_changes", "expected a list of {at_s: seconds, goal: [..]} mappings"))
+        return
+    if len(changes) > MAX_GOAL_CHANGES:
+        problems.append(("goal_changes", f"at most {MAX_GOAL_CHANGES} goal changes (goal_pose keeps "
+                                         f"{MAX_GOAL_CHANGES + 1} goals for late joiners), got {len(changes)}"))
+    max_t = _get(sc, "sim.max_sim_time") if isinstance(sc.get("sim"), dict) else None
+    for i, change in enumerate(changes):
+        path = f"goal_changes[{i}]"
+        if not isinstance(change, dict) or set(change) != {"at_s", "goal"}:
+            problems.append((path, f"expected a mapping with exactly the keys at_s and goal, got {change!r}"))
+            continue
+        at = change["at_s"]
+        if not _is_number(at) or at <= 0:
+            problems.append((f"{path}.at_s", f"must be a positive number of seconds, got {at!r}"))
+        elif _is_number(max_t) and at >= max_t:
+            problems.append((f"{path}.at_s", f"{at} s is not before sim.max_sim_time = {max_t} s"))
+        goal = _check_point(change["goal"], f"{path}.goal", n, problems)
+        if goal is None:
+            continue
+        reason = goal_problem(goal, Box(ws[:, 0], ws[:, 1]), [Box(b[:, 0], b[:, 1]) for b in blind])
+        if reason is not None:
+            problems.append((f"{path}.goal", reason))
+
+
 def validate(raw: Any, source: str = "") -> dict:
     """Return the resolved scenario (defaults filled in) or raise ScenarioError listing every problem."""
     problems: list[tuple[str, str]] = []
@@ -227,6 +261,7 @@ def validate(raw: Any, source: str = "") -> dict:
                 if np.all(p >= b[:, 0]) and np.all(p <= b[:, 1]):
                     problems.append((key, f"{p.tolist()} lies in blind_regions[{i}]; the paper's Assumption 3 "
                                           "requires start and target in the observed region"))
+        _check_goal_changes(sc.get("goal_changes"), n, ws, blind, sc, problems)
         if ub is not None and "dynamics" not in bad_paths:
             from .dynamics import ControlAffineDynamics
             try:
@@ -334,6 +369,12 @@ class Scenario:
     @property
     def target(self) -> np.ndarray:
         return np.asarray(self.data["target"], dtype=float)
+
+    @property
+    def goal_changes(self) -> list[tuple[int, np.ndarray]]:
+        """``goal_changes`` as (stamp in ns, goal ``(n,)``), in the order given."""
+        return [(int(round(float(c["at_s"]) * 1e9)), np.asarray(c["goal"], dtype=float))
+                for c in self.data["goal_changes"]]
 
     @property
     def period_ns(self) -> int:

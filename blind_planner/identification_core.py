@@ -40,7 +40,11 @@ from .abstraction import Abstraction
 from .abstraction_builder import AbstractionBuilder
 from .config import Scenario
 from .dropout import DropoutTracker
+from .goals import GoalSchedule, ScheduledGoal, goal_problem
 from .identification import OnlineIdentifier
+
+#: Core events the identification node publishes as status (the rest stay in the in-process record).
+STATUS_EVENTS = ("tile_identified", "abstraction", "goal_applied")
 
 
 @dataclass
@@ -70,6 +74,29 @@ class IdentificationCore:
         self.driving_tile: int | None = None
         self.driving_samples_at_fit = 0
         self.dropouts = DropoutTracker(int(scenario["control.max_dropout_steps"]), self.dt)
+        self.goals = GoalSchedule()
+        self.next_step_ns = 0
+        self.last_pose: np.ndarray | None = None
+
+    def request_goal(self, goal, stamp_ns: int = 0) -> tuple[str | None, ScheduledGoal | None]:
+        """Queue a goal from ``goal_pose`` (same rule as the planner, :mod:`blind_planner.goals`)."""
+        reason = goal_problem(goal, self.s.workspace, self.s.blind_regions)
+        if reason is not None:
+            return reason, None
+        return None, self.goals.offer(goal, stamp_ns, self.next_step_ns)
+
+    def _apply_goal(self, goal: np.ndarray, x: np.ndarray | None, events: list) -> None:
+        """Refine toward a new goal from the latest position known (paper §III-B) and re-target."""
+        origin = x if x is not None else (self.last_pose if self.last_pose is not None else self.s.start)
+        refined = self.builder.set_target(goal, origin)
+        events.append({"event": "goal_applied", "goal": goal.tolist(), "refined": bool(refined)})
+        if not refined:
+            return
+        if self.identifier is not None and self.identifier_tile not in self.builder.partition:
+            events.append({"event": "identification_abandoned", "tile": self.identifier_tile})
+            self.identifier = None
+        if self.tile is not None and self.tile not in self.builder.partition:
+            self.tile = None   # split: the tile containing x is entered anew below
 
     def _start_identifier(self, tile: int) -> None:
         box = self.builder.partition.box(tile)
@@ -96,6 +123,11 @@ class IdentificationCore:
         t = t_ns * 1e-9
         events: list[dict] = []
         rebuild = self.abstraction is None
+        self.next_step_ns = t_ns + self.s.period_ns
+        due = self.goals.due(t_ns)
+        if due is not None and not np.array_equal(due.goal, self.builder.target):
+            self._apply_goal(due.goal, x, events)
+            rebuild = True      # the abstraction's target tile changes even when no tile does
         # A missing pose is either a short dropout (identifier and tile kept) or sight loss.
         dropout = x is None and self.dropouts.missing(u_prev)
         # 1. The previous step's sample is complete now that u_prev is known.
@@ -153,4 +185,5 @@ class IdentificationCore:
             self.identifier = None
         if x is not None:
             self.dropouts.observed(x, self.abstraction)
+            self.last_pose = np.asarray(x, dtype=float)
         return IdentificationOutput(abstraction, excitation, self.tile, events)

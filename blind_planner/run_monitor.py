@@ -50,7 +50,7 @@ def _topic_table() -> list[tuple[str, type, str, str]]:
         (c.POSE, PoseStamped, "step", ""),
         (c.CMD_VEL, TwistStamped, "step", ""),
         (c.APPLIED_CMD, TwistStamped, "step", "applied_cmd"),
-        (c.GOAL_POSE, PoseStamped, "latched", ""),
+        (c.GOAL_POSE, PoseStamped, "goal", ""),
         (c.PLAN, PathMsg, "latched", ""),
         (c.ABSTRACTION, String, "latched", ""),
         (c.POLICY, String, "latched", ""),
@@ -62,7 +62,8 @@ def _topic_table() -> list[tuple[str, type, str, str]]:
     ]
 
 
-_QOS = {"step": c.STEP_QOS, "latched": c.LATCHED_QOS, "status": c.STATUS_QOS}
+#: goal_pose gets a volatile subscription beside the latched one: only it matches volatile publishers.
+_QOS = {"step": c.STEP_QOS, "latched": c.LATCHED_QOS, "status": c.STATUS_QOS, "goal": c.GOAL_VOLATILE_QOS}
 
 
 class RunMonitor(Node):
@@ -77,7 +78,7 @@ class RunMonitor(Node):
         self.scenario = scenario
         self.tracker = tracker
         self.received: dict[str, int] = {}
-        self._goal_pub = self.create_publisher(PoseStamped, c.GOAL_POSE, c.LATCHED_QOS)
+        self._goal_pub = self.create_publisher(PoseStamped, c.GOAL_POSE, c.GOAL_LATCHED_QOS)
         self._subs = {}
         bag_topics: dict[str, tuple[str, bool]] = {}
         for topic, cls, qos_name, role in _topic_table():
@@ -85,9 +86,12 @@ class RunMonitor(Node):
                 continue
             resolved = self.resolve_topic_name(topic)
             handler = getattr(self, f"_on_{role}") if role else None
-            self._subs[resolved] = self.create_subscription(
-                cls, topic, self._make_callback(resolved, cls, handler), _QOS[qos_name], raw=True)
-            bag_topics[resolved] = (msgtype_name(cls), qos_name == "latched")
+            callback = self._make_callback(resolved, cls, handler)
+            if qos_name == "goal":   # latched and volatile goal publishers alike (see nodes.common.subscribe_goal)
+                callback = c.once_per_message(callback, remember=c.GOAL_DEPTH)
+                self.create_subscription(cls, topic, callback, c.GOAL_LATCHED_QOS, raw=True)
+            self._subs[resolved] = self.create_subscription(cls, topic, callback, _QOS[qos_name], raw=True)
+            bag_topics[resolved] = (msgtype_name(cls), qos_name in ("latched", "goal"))  # goals replay latched
             self.received[resolved] = 0
         self.bag = BagWriter(bag_path, bag_topics) if bag_path is not None else None
 
@@ -140,10 +144,14 @@ class RunMonitor(Node):
             self.tracker.on_status(data)
 
     def publish_goal(self) -> None:
-        """Latch the scenario target on goal_pose (frame map, stamp 0, z = flight altitude)."""
-        msg = state_to_pose(self.scenario.target, 0, altitude=float(self.scenario["sim.altitude"]))
-        self._goal_pub.publish(msg)
+        """Latch the scenario target on goal_pose (frame map, stamp 0, z = flight altitude), then each
+        of its ``goal_changes`` stamped with its time (it holds from that step, :mod:`blind_planner.goals`)."""
+        z = float(self.scenario["sim.altitude"])
+        self._goal_pub.publish(state_to_pose(self.scenario.target, 0, altitude=z))
         self.tracker.events.emit("goal_published", None, target=self.scenario.target.tolist())
+        for stamp, goal in self.scenario.goal_changes:
+            self._goal_pub.publish(state_to_pose(goal, stamp, altitude=z))
+            self.tracker.events.emit("goal_published", None, target=goal.tolist(), at_ns=stamp)
 
     def unmatched_topics(self, required: tuple[str, ...] = ()) -> list[str]:
         """Topics whose publishers are not all matched to our subscriptions yet.

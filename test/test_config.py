@@ -66,6 +66,18 @@ def test_case_study_loads_with_defaults():
         (lambda r: r["control"].update(max_dropout_steps=1.5), "control.max_dropout_steps", "non-negative integer"),
         (lambda r: r["control"].update(max_dropout_steps="3"), "control.max_dropout_steps", "non-negative integer"),
         (lambda r: r["control"].update(max_dropout_steps=True), "control.max_dropout_steps", "non-negative integer"),
+        (lambda r: r.update(goal_changes={"at_s": 1}), "goal_changes", "expected a list"),
+        (lambda r: r.update(goal_changes=[{"at_s": 1, "goal": [0, 0], "x": 1}]), "goal_changes[0]", "exactly the keys"),
+        (lambda r: r.update(goal_changes=[{"at_s": 0, "goal": [0, 0]}]), "goal_changes[0].at_s", "positive"),
+        (lambda r: r.update(goal_changes=[{"at_s": 1e9, "goal": [0, 0]}]), "goal_changes[0].at_s",
+         "before sim.max_sim_time"),
+        (lambda r: r.update(goal_changes=[{"at_s": 1, "goal": [0, 0]}, {"at_s": 2, "goal": [2.0, 0.0]}]),
+         "goal_changes[1].goal", "blind region 0"),
+        (lambda r: r.update(goal_changes=[{"at_s": 1, "goal": [20.0, 0.0]}]), "goal_changes[0].goal",
+         "outside the workspace"),
+        (lambda r: r.update(goal_changes=[{"at_s": 1, "goal": [0.0]}]), "goal_changes[0].goal", "2 finite numbers"),
+        (lambda r: r.update(goal_changes=[{"at_s": 1 + i, "goal": [0, 0]} for i in range(64)]), "goal_changes",
+         "at most 63"),
     ],
 )
 def test_each_error_names_its_key(mutate, key, words):

@@ -118,3 +118,24 @@ def test_case_study_lambda_300_avoids_the_blind_region_under_ros(tmp_path):
     assert len(truth) > 100 and not any(box.contains(p) for p in truth)
     reference = run_closed_loop(Scenario.load("config/case_study.yaml", ["risk.lambda=300"]))
     assert metrics["traversal_time_s"] == reference.metrics["traversal_time_s"]
+
+
+def test_a_scheduled_goal_change_is_followed_identically_under_ros(tmp_path):
+    """goal_changes: the orchestrator publishes the new goal stamped t = 1 s; identification refines toward
+    it and the planner replans for it at that step in both runs, which stay equal byte for byte."""
+    change = "goal_changes=[{at_s: 1.0, goal: [-3.0, -2.5]}]"
+    proc = _run(tmp_path / "ros", "--set", change)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    scenario = Scenario.load(SCENARIO, [change])
+    local = run_to_folder(scenario, tmp_path / "in_process")
+    ros = json.loads((tmp_path / "ros" / "metrics.json").read_text())
+    assert ros["success"] and np.linalg.norm(np.array(ros["final_position"]) - [-3.0, -2.5]) <= 0.2
+    ros_csv, local_csv = (tmp_path / d / "trajectory.csv" for d in ("ros", "in_process"))
+    assert ros_csv.read_bytes() == local_csv.read_bytes()
+    assert {k: ros[k] for k in STEP_METRICS} == {k: local.metrics[k] for k in STEP_METRICS}
+    accepted = [e for e in read_events(tmp_path / "ros" / "events.jsonl") if e["event"] == "goal_accepted"]
+    assert [(e["stamp_ns"], e["goal"]) for e in accepted] == [(0, [0.5, -3.0]), (1_000_000_000, [-3.0, -2.5])]
+    assert "goal [-3.0, -2.5]: partition refined toward it from step t = 1 s" in (
+        tmp_path / "ros" / "logs" / "identification.log").read_text()
+    steps = [r.split(",") for r in (tmp_path / "ros" / "trajectory.csv").read_text().splitlines()[1:]]
+    assert float(steps[20][0]) == 1.0 and ros["traversal_time_s"] > 1.0

@@ -86,3 +86,22 @@ def test_tracker_follows_each_goal_from_its_step(tmp_path):
     m = tracker.close()
     assert m["final_error_m"] == 0.0
     assert not (tmp_path / "events.jsonl").exists()     # no run folder: nothing written
+
+
+def test_identification_refines_toward_the_goal_at_its_step():
+    from blind_planner.identification_core import IdentificationCore
+
+    scenario = Scenario.load("config/ci_small.yaml")
+    core = IdentificationCore(scenario)
+    goal = np.array([-3.0, -2.5])
+    assert "outside" in core.request_goal([9.0, 0.0], DT)[0]
+    reason, sched = core.request_goal(goal, 2 * DT)
+    assert reason is None and sched.effective_ns == 2 * DT
+    x, u = scenario.start, np.zeros(2)
+    outs = [core.step(k * DT, x, None if k == 0 else u) for k in range(3)]
+    assert not any(e["event"] == "goal_applied" for o in outs[:2] for e in o.events)
+    applied = [e for e in outs[2].events if e["event"] == "goal_applied"]
+    assert applied == [{"event": "goal_applied", "goal": goal.tolist(), "refined": True}]
+    assert outs[2].abstraction is not None       # re-targeted even where no tile changed
+    assert outs[2].abstraction.target_tile == core.builder.partition.locate(goal)
+    assert outs[0].abstraction.target_tile == core.builder.partition.locate(scenario.target)

@@ -111,8 +111,18 @@ def test_planner_node_accepts_and_rejects_goals(node_processes, ros_harness, tmp
         goal_pub.publish(state_to_pose(goal, 0))
         n = len(events())
         assert h.spin_until(lambda n=n: len(events()) > n, 20.0), proc.output()
+    # RViz's "2D Goal Pose" and a default ros2 topic pub are volatile publishers: they must reach the planner
+    # too, and a goal stamped ahead of time holds from its step.
+    volatile_pub = h.node.create_publisher(PoseStamped, "goal_pose", 10)
+    assert h.spin_until(lambda: volatile_pub.get_subscription_count() >= 1, 30.0)
+    n = len(events())
+    volatile_pub.publish(state_to_pose([-2.5, -2.0], 2_000_000_000))
+    assert h.spin_until(lambda: len(events()) > n, 20.0), proc.output()
+    h.spin_for(1.0)   # a second delivery of a latched goal (it reaches both subscriptions) would show here
     kinds = [(e.get("event"), e.get("goal")) for e in events()]
     assert kinds[0][0] == "goal_rejected" and kinds[1][0] == "goal_rejected"
-    assert kinds[2] == ("goal_accepted", [-3.0, -2.5])
+    assert kinds[2] == ("goal_accepted", [-3.0, -2.5]) and events()[2]["stamp_ns"] == 0
+    assert kinds[3] == ("goal_accepted", [-2.5, -2.0]) and events()[3]["stamp_ns"] == 2_000_000_000
+    assert len(kinds) == 4, kinds
     assert "outside the workspace" in events()[0]["reason"] and "blind region" in events()[1]["reason"]
     assert proc.alive()

@@ -6,13 +6,16 @@ and encode the results.
 
 from __future__ import annotations
 
+import collections
 import sys
 from collections.abc import Callable
 
 import rclpy
+from geometry_msgs.msg import PoseStamped
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import serialize_message
 
 from ..config import Scenario
 from ..errors import BlindPlannerError
@@ -38,12 +41,48 @@ CONTROLLER_STATE = "blind_planner/controller_state"
 #: Per-step data (poses, commands, lockstep ticks): reliable, deep enough that no step is lost.
 STEP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200, reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
-#: Latched documents (abstraction, policy, plan, markers, goal): late joiners get the latest one.
+#: Latched documents (abstraction, policy, plan, markers): late joiners get the latest one.
 LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
 #: Status messages.
 STATUS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.VOLATILE)
+#: goal_pose keeps up to this many goals for late joiners: the scenario's target and its goal changes.
+GOAL_DEPTH = 64
+#: goal_pose from latched publishers (the orchestrator: the target and every scheduled goal change).
+GOAL_LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=GOAL_DEPTH,
+                              reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+#: goal_pose from volatile publishers (RViz's "2D Goal Pose", a default-QoS ``ros2 topic pub``): a
+#: TRANSIENT_LOCAL subscription does not match them (DDS durability rule), so goals get two.
+GOAL_VOLATILE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=GOAL_DEPTH,
+                               reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+
+
+def once_per_message(callback: Callable, key: Callable = lambda m: m, remember: int = 8) -> Callable:
+    """Wrap ``callback`` so that a message whose ``key`` equals one of the last ``remember`` is dropped.
+
+    For one topic subscribed twice (latched and volatile): a latched publisher reaches both.
+    """
+    recent: collections.deque = collections.deque(maxlen=remember)
+
+    def deduplicated(msg) -> None:
+        k = key(msg)
+        if k in recent:
+            return
+        recent.append(k)
+        callback(msg)
+    return deduplicated
+
+
+def subscribe_goal(node: Node, callback: Callable) -> None:
+    """Subscribe ``goal_pose`` for latched and volatile publishers alike, each message once.
+
+    A message equal to a recent one (same header and pose) is delivered once; publishing the same
+    goal again changes nothing anyway.
+    """
+    once = once_per_message(callback, key=serialize_message, remember=GOAL_DEPTH)
+    node.create_subscription(PoseStamped, GOAL_POSE, once, GOAL_LATCHED_QOS)
+    node.create_subscription(PoseStamped, GOAL_POSE, once, GOAL_VOLATILE_QOS)
 
 
 def load_scenario_parameter(node: Node) -> Scenario:

@@ -14,19 +14,21 @@ from geometry_msgs.msg import PoseStamped, TwistStamped
 from rclpy.node import Node
 from std_msgs.msg import String
 
-from msg_adapters import encode_json, twist_to_input
+from msg_adapters import encode_json, pose_to_state, twist_to_input
 
 from ..errors import MessageError
-from ..identification_core import IdentificationCore
+from ..identification_core import STATUS_EVENTS, IdentificationCore
 from .common import (
     ABSTRACTION,
     CMD_VEL,
     GATE_TICK,
+    GOAL_POSE,
     IDENTIFICATION_TICK,
     LATCHED_QOS,
     POSE,
     STEP_QOS,
     run_node,
+    subscribe_goal,
 )
 from .lockstep import StampBuffer, StepNode
 
@@ -47,6 +49,7 @@ class Identification(StepNode, Node):
         self.create_subscription(String, GATE_TICK, self._on_tick, STEP_QOS)
         self.create_subscription(PoseStamped, POSE, self.on_pose, STEP_QOS)
         self.create_subscription(TwistStamped, CMD_VEL, self._on_cmd, STEP_QOS)
+        subscribe_goal(self, self._on_goal)
         self.get_logger().info(f"{len(self.core.builder.partition)} tiles, "
                                f"{len(self.core.builder.partition.blind_ids())} blind; lockstep={self.lockstep}")
 
@@ -57,6 +60,20 @@ class Identification(StepNode, Node):
             return
         self.ticks.put(int(tick["stamp_ns"]), bool(tick["observed"]))
         self._advance()
+
+    def _on_goal(self, msg: PoseStamped) -> None:
+        """A goal: refine toward it from the step its stamp names (the planner reports rejections)."""
+        try:
+            goal, stamp = pose_to_state(msg, self.n, topic=GOAL_POSE)
+        except MessageError as exc:
+            self.get_logger().info(f"ignored goal: {exc}")
+            return
+        reason, scheduled = self.core.request_goal(goal, stamp)
+        if reason is not None:
+            self.get_logger().info(f"ignored goal {goal.tolist()}: {reason}")
+        else:
+            self.get_logger().info(f"goal {goal.tolist()}: partition refined toward it from step "
+                                   f"t = {scheduled.effective_ns / 1e9:g} s")
 
     def _on_cmd(self, msg: TwistStamped) -> None:
         try:
@@ -95,7 +112,7 @@ class Identification(StepNode, Node):
             messages.append(tick)
             self.repeats.put(stamp, messages)
             for e in out.events:
-                if e.get("event") in ("tile_identified", "abstraction"):
+                if e.get("event") in STATUS_EVENTS:
                     self.publish_status("ok", stamp_ns=stamp, **e)
             self.next_stamp = stamp + self.dt_ns
             self.ticks.prune_before(self.next_stamp)

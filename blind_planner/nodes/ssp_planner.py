@@ -23,7 +23,6 @@ from visualization_msgs.msg import MarkerArray
 
 from msg_adapters import encode_json, pose_to_state, route_to_path
 from msg_adapters.markers import abstraction_markers
-from msg_adapters.stamps import stamp_to_ns
 
 from ..errors import MessageError
 from ..planner_core import PlannerCore
@@ -39,6 +38,7 @@ from .common import (
     POSE,
     STEP_QOS,
     run_node,
+    subscribe_goal,
 )
 from .lockstep import StampBuffer, StepNode
 
@@ -61,18 +61,18 @@ class SspPlanner(StepNode, Node):
         self.create_subscription(String, IDENTIFICATION_TICK, self._on_tick, STEP_QOS)
         self.create_subscription(PoseStamped, POSE, self.on_pose, STEP_QOS)
         self.create_subscription(String, ABSTRACTION, self.on_abstraction, LATCHED_QOS)
-        self.create_subscription(PoseStamped, GOAL_POSE, self._on_goal, LATCHED_QOS)
+        subscribe_goal(self, self._on_goal)
         self.get_logger().info(f"lambda = {lam:g}, cost model {self.scenario['risk.cost_model']}, "
                                f"estimator {self.scenario['risk.estimator']}")
 
     def _on_goal(self, msg: PoseStamped) -> None:
         try:
-            goal, _ = pose_to_state(msg, self.n, topic=GOAL_POSE)
+            goal, stamp = pose_to_state(msg, self.n, topic=GOAL_POSE)
         except MessageError as exc:
             self.get_logger().error(f"rejected goal: {exc}")
             self.publish_status("warn", event="goal_rejected", reason=str(exc))
             return
-        reason, scheduled = self.core.request_goal(goal, stamp_to_ns(msg.header.stamp))
+        reason, scheduled = self.core.request_goal(goal, stamp)
         if reason is not None:
             self.get_logger().error(f"rejected goal {goal.tolist()}: {reason}")
             self.publish_status("warn", event="goal_rejected", reason=reason, goal=goal.tolist())
