@@ -17,6 +17,7 @@ import numpy as np
 
 from .config import Scenario
 from .controller_core import ControllerCore, Mode
+from .errors import ConfigError
 from .gate_core import GateCore
 from .identification_core import STATUS_EVENTS as IDENTIFICATION_STATUS_EVENTS
 from .identification_core import IdentificationCore
@@ -78,16 +79,19 @@ def run_closed_loop(scenario: Scenario, max_steps: int | None = None, progress=N
         k_max = min(k_max, max_steps)
     rows: list[StepRecord] = []
     events: list[dict] = []
-    for stamp, goal in scenario.goal_changes:   # what the orchestrator publishes on goal_pose, stamped
-        ident.request_goal(goal, stamp)
-        _, scheduled = planner.request_goal(goal, stamp)
-        tracker.on_status(_status("ssp_planner", scheduled.effective_ns,
-                                  {"event": "goal_accepted", "goal": goal.tolist(),
-                                   "requested_ns": scheduled.requested_ns, "late": scheduled.late}))
     u_prev = None
     abstraction = policy = None
     sim = None
     try:
+        for stamp, goal in scenario.goal_changes:   # what the orchestrator publishes on goal_pose, stamped
+            ident.request_goal(goal, stamp)
+            reason, scheduled = planner.request_goal(goal, stamp)
+            if reason is not None:   # validation rejects these; a goal nobody checked is a bug
+                raise ConfigError("goal_changes", reason)
+            tracker.on_status(_status("ssp_planner", scheduled.effective_ns,
+                                      {"event": "goal_accepted", "goal": goal.tolist(),
+                                       "requested_ns": scheduled.requested_ns, "late": scheduled.late,
+                                       "wall_clock": scheduled.wall_clock}))
         sim = SimCore(scenario.dynamics(), scenario.start, scenario.dt, altitude=float(scenario["sim.altitude"]),
                       tracking=scenario["sim.tracking"])
         for k in range(k_max + 1):

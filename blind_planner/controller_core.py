@@ -86,6 +86,7 @@ class ControllerCore:
         self.schedule = None
         self.schedule_t0_ns = 0
         self.expected_exit_tile: int | None = None
+        self.expected_exit_box: Box | None = None
         self.blind_since_ns: int | None = None
         self.nominal_state: np.ndarray | None = None
         self.dropouts = DropoutTracker(int(scenario["control.max_dropout_steps"]), self.dt)
@@ -108,6 +109,8 @@ class ControllerCore:
             self.schedule = None
             return False
         self.schedule, self.expected_exit_tile = plan
+        info = abstraction.tiles.get(self.expected_exit_tile) if self.expected_exit_tile is not None else None
+        self.expected_exit_box = info.box if info is not None else None
         self.schedule_t0_ns = t_ns
         return True
 
@@ -143,11 +146,15 @@ class ControllerCore:
             self.nominal_state = None
         tile = abstraction.locate(x) if abstraction is not None else None
         if self.schedule is not None or self.expected_exit_tile is not None:
-            if self.expected_exit_tile is not None and tile is not None and tile != self.expected_exit_tile:
+            # Intended: seen again inside the expected exit tile's box (the tile may have been split by a
+            # refinement on this very step, so its id alone would not do).
+            box = self.expected_exit_box
+            intended = tile == self.expected_exit_tile or (box is not None and box.contains(x))
+            if self.expected_exit_tile is not None and tile is not None and not intended:
                 events.append({"event": "unintended_transition", "expected_tile": self.expected_exit_tile,
                                "tile": tile})
             self.schedule = None
-            self.expected_exit_tile = None
+            self.expected_exit_tile = self.expected_exit_box = None
         self.last_x, self.last_tile = x, tile
         info = abstraction.tiles.get(tile) if (abstraction is not None and tile is not None) else None
         model = info.model if info is not None else None

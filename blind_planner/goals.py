@@ -4,13 +4,15 @@ A goal arrives on ``goal_pose`` (geometry_msgs/PoseStamped). Its header stamp sa
 effect, so that a lockstep run with goal changes is a function of its scenario, not of when the
 message happened to arrive:
 
-* stamp 0 (unset): at the next step the node processes (wall-clock dependent mid-run, but the
-  orchestrator publishes the scenario's target before step 0 is processed);
-* stamp t > 0 (sim time): at the first step with stamp >= t. A goal whose time has already
-  passed when it arrives takes effect at the next step and is reported as late.
+* stamp 0 (unset): at the next step the node processes (wall-clock dependent mid-run);
+* stamp t > 0 (sim time): at the first step with stamp >= t. A goal arriving after such a step
+  was already processed takes effect at the next step and is reported as late;
+* a stamp beyond ``sim.max_sim_time`` cannot be sim time (RViz stamps its goals with wall-clock
+  time): treated as unset and reported.
 
-The identification node (partition refinement toward the goal, paper §III-B) and the planner
-(goal tile of the SSP, paper §IV-C) apply the same rule, so they switch at the same step.
+The planner (goal tile of the SSP, paper §IV-C) switches at that step; the identification node
+(partition refined toward the goal, paper §III-B) at that step or, while it has no pose, at the
+next step with one.
 """
 
 from __future__ import annotations
@@ -45,29 +47,41 @@ def goal_problem(goal, workspace: Box, blind_regions: Sequence[Box]) -> str | No
 
 @dataclass(frozen=True)
 class ScheduledGoal:
-    """A valid goal and the step stamp (ns) from which it holds."""
+    """A valid goal and the stamp (ns) from which it holds: the first step at or after ``effective_ns``."""
 
     goal: np.ndarray
     effective_ns: int
     requested_ns: int
-    late: bool
+    late: bool            # a step at or after the requested stamp had already been processed
+    wall_clock: bool      # the stamp was beyond the run's horizon (read as unset)
 
 
 class GoalSchedule:
-    """Pending goals of one node, released at their step (see the module docstring)."""
+    """Pending goals of one node, released at their step (see the module docstring).
 
-    def __init__(self) -> None:
+    ``horizon_ns``: stamps beyond it are not sim time (``sim.max_sim_time``).
+    """
+
+    def __init__(self, horizon_ns: int | None = None) -> None:
+        self.horizon_ns = horizon_ns
         self._pending: list[tuple[int, int, ScheduledGoal]] = []
         self._arrivals = 0
 
-    def offer(self, goal, stamp_ns: int, next_step_ns: int) -> ScheduledGoal:
-        """Queue a (validated) goal stamped ``stamp_ns``; ``next_step_ns`` is the node's next step."""
+    def offer(self, goal, stamp_ns: int, next_step_ns: int, processed_ns: int | None = None) -> ScheduledGoal:
+        """Queue a (validated) goal stamped ``stamp_ns``.
+
+        ``next_step_ns``: the node's next step; ``processed_ns``: the last step it processed (None: none).
+        """
         stamp_ns, next_step_ns = int(stamp_ns), int(next_step_ns)
         if stamp_ns < 0:
             raise ValueError(f"goal stamp must be >= 0 ns, got {stamp_ns}")
-        late = 0 < stamp_ns < next_step_ns
-        effective = stamp_ns if stamp_ns >= next_step_ns else next_step_ns
-        item = ScheduledGoal(np.asarray(goal, dtype=float).copy(), effective, stamp_ns, late)
+        wall_clock = self.horizon_ns is not None and stamp_ns > self.horizon_ns
+        late = not wall_clock and stamp_ns > 0 and processed_ns is not None and stamp_ns <= processed_ns
+        if stamp_ns == 0 or wall_clock or late:
+            effective = next_step_ns
+        else:
+            effective = stamp_ns
+        item = ScheduledGoal(np.asarray(goal, dtype=float).copy(), effective, stamp_ns, late, wall_clock)
         self._pending.append((effective, self._arrivals, item))
         self._arrivals += 1
         self._pending.sort(key=lambda e: (e[0], e[1]))

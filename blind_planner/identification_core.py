@@ -74,21 +74,21 @@ class IdentificationCore:
         self.driving_tile: int | None = None
         self.driving_samples_at_fit = 0
         self.dropouts = DropoutTracker(int(scenario["control.max_dropout_steps"]), self.dt)
-        self.goals = GoalSchedule()
+        self.goals = GoalSchedule(horizon_ns=int(round(float(scenario["sim.max_sim_time"]) * 1e9)))
         self.next_step_ns = 0
-        self.last_pose: np.ndarray | None = None
+        self.processed_ns: int | None = None      # the last step processed
+        self.pending_goal: np.ndarray | None = None   # due while there was no pose: applied at the next one
 
     def request_goal(self, goal, stamp_ns: int = 0) -> tuple[str | None, ScheduledGoal | None]:
         """Queue a goal from ``goal_pose`` (same rule as the planner, :mod:`blind_planner.goals`)."""
         reason = goal_problem(goal, self.s.workspace, self.s.blind_regions)
         if reason is not None:
             return reason, None
-        return None, self.goals.offer(goal, stamp_ns, self.next_step_ns)
+        return None, self.goals.offer(goal, stamp_ns, self.next_step_ns, self.processed_ns)
 
-    def _apply_goal(self, goal: np.ndarray, x: np.ndarray | None, events: list) -> None:
-        """Refine toward a new goal from the latest position known (paper §III-B) and re-target."""
-        origin = x if x is not None else (self.last_pose if self.last_pose is not None else self.s.start)
-        refined = self.builder.set_target(goal, origin)
+    def _apply_goal(self, goal: np.ndarray, x: np.ndarray, events: list) -> None:
+        """Refine toward a new goal from the pose ``x`` (paper §III-B) and re-target the abstraction."""
+        refined = self.builder.set_target(goal, x)
         events.append({"event": "goal_applied", "goal": goal.tolist(), "refined": bool(refined)})
         if not refined:
             return
@@ -123,11 +123,10 @@ class IdentificationCore:
         t = t_ns * 1e-9
         events: list[dict] = []
         rebuild = self.abstraction is None
-        self.next_step_ns = t_ns + self.s.period_ns
+        self.next_step_ns, self.processed_ns = t_ns + self.s.period_ns, t_ns
         due = self.goals.due(t_ns)
-        if due is not None and not np.array_equal(due.goal, self.builder.target):
-            self._apply_goal(due.goal, x, events)
-            rebuild = True      # the abstraction's target tile changes even when no tile does
+        if due is not None:
+            self.pending_goal = due.goal
         # A missing pose is either a short dropout (identifier and tile kept) or sight loss.
         dropout = x is None and self.dropouts.missing(u_prev)
         # 1. The previous step's sample is complete now that u_prev is known.
@@ -150,6 +149,13 @@ class IdentificationCore:
         if self.driving is not None and not dropout and (
                 x is None or self.builder.partition.locate(x) != self.driving_tile):
             rebuild = self._finish_refit(events) or rebuild
+        # 1c. A goal that is due: refine toward it from this pose (paper §III-B). Without a pose it
+        # waits for the next one, so that no tile is split under a blind or dead-reckoned stretch.
+        if self.pending_goal is not None and x is not None:
+            goal, self.pending_goal = self.pending_goal, None
+            if not np.array_equal(goal, self.builder.target):
+                self._apply_goal(goal, x, events)
+                rebuild = True      # the abstraction's target tile changes even when no tile does
         # 2. Tile entry with a pose: refine and maybe start identifying.
         if x is not None:
             tile = self.builder.partition.locate(x)
@@ -185,5 +191,4 @@ class IdentificationCore:
             self.identifier = None
         if x is not None:
             self.dropouts.observed(x, self.abstraction)
-            self.last_pose = np.asarray(x, dtype=float)
         return IdentificationOutput(abstraction, excitation, self.tile, events)

@@ -53,8 +53,9 @@ class PlannerCore:
         self.failure_cost = float(scenario["risk.failure_cost"])
         self.goal = scenario.target
         self._goal_changed = False
-        self.goals = GoalSchedule()
+        self.goals = GoalSchedule(horizon_ns=int(round(float(scenario["sim.max_sim_time"]) * 1e9)))
         self.next_step_ns = 0
+        self.processed_ns: int | None = None      # the last step processed
         self.workspace = scenario.workspace
         self.blind_regions = scenario.blind_regions
         self.policy: Policy | None = None
@@ -85,10 +86,10 @@ class PlannerCore:
         reason = goal_problem(goal, self.workspace, self.blind_regions)
         if reason is not None:
             return reason, None
-        return None, self.goals.offer(goal, stamp_ns, self.next_step_ns)
+        return None, self.goals.offer(goal, stamp_ns, self.next_step_ns, self.processed_ns)
 
     def step(self, t_ns: int, x, abstraction: Abstraction | None, new_abstraction: bool) -> PlanOutput:
-        self.next_step_ns = t_ns + self.s.period_ns
+        self.next_step_ns, self.processed_ns = t_ns + self.s.period_ns, t_ns
         due = self.goals.due(t_ns)
         if due is not None:
             self.set_goal(due.goal)

@@ -59,6 +59,8 @@ EVENT_ORDER = {
 }
 DEFAULT_EVENT_RANK = 2
 TERMINAL_EVENTS = {"run_end_decided": 1, "run_end": 2}
+#: Events stamped with a future step (when they take effect): an unstamped event never inherits it.
+SCHEDULED_EVENTS = {"goal_accepted"}
 
 
 def event_sort_key(record: dict, stamp: int, seq: int) -> tuple:
@@ -97,7 +99,7 @@ class EventLog:
             if self._fh is not None:
                 self._fh.write(line)
                 self._fh.flush()
-            if stamp_ns is not None:
+            if stamp_ns is not None and event not in SCHEDULED_EVENTS:
                 self._last_stamp = stamp_ns
             self._lines.append((event_sort_key(record, self._last_stamp, self.count), line))
             self.count += 1

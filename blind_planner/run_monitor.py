@@ -88,7 +88,7 @@ class RunMonitor(Node):
             handler = getattr(self, f"_on_{role}") if role else None
             callback = self._make_callback(resolved, cls, handler)
             if qos_name == "goal":   # latched and volatile goal publishers alike (see nodes.common.subscribe_goal)
-                callback = c.once_per_message(callback, remember=c.GOAL_DEPTH)
+                callback = c.once_per_message(callback)
                 self.create_subscription(cls, topic, callback, c.GOAL_LATCHED_QOS, raw=True)
             self._subs[resolved] = self.create_subscription(cls, topic, callback, _QOS[qos_name], raw=True)
             bag_topics[resolved] = (msgtype_name(cls), qos_name in ("latched", "goal"))  # goals replay latched

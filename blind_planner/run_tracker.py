@@ -209,10 +209,15 @@ class RunTracker:
             except (TypeError, ValueError):
                 goal = np.zeros(0)
             if goal.shape == self.target.shape and np.all(np.isfinite(goal)):
-                self._goals.append((stamp or 0, goal))
+                first = stamp or 0
+                changes = not np.array_equal(goal, self.target_at(first))
+                self._goals.append((first, goal))
                 self._goals.sort(key=lambda e: e[0])   # stable: of two goals for one step the later wins
                 self.target = self._goals[-1][1]
-                self.events.emit("goal_accepted", stamp, node=node, goal=goal.tolist())
+                if changes:   # re-confirming the goal in effect (the target at start-up) is not an event
+                    self.events.emit("goal_accepted", stamp, node=node, goal=goal.tolist())
+        elif event == "goal_applied":
+            self.events.emit("goal_applied", stamp, node=node, goal=data.get("goal"), refined=data.get("refined"))
         if event == "replanned":
             self.replans += 1
             self.events.emit("replanned", stamp, node=node, message=message, **extra)

@@ -60,18 +60,20 @@ def test_final_approach_then_done(world):
     assert np.linalg.norm(model.velocity(np.array(s.target) + 0.05, done.u)) < 0.05   # holds position
 
 
+def _go_blind(core, a, p):
+    """Seen just before the route's blind region, then blind: the first blind step's output."""
+    route = p.route
+    last_obs = route[next(i for i, t in enumerate(route) if a.tiles[t].blind) - 1]
+    facet, _ = p.actions[last_obs]
+    box = a.tiles[last_obs].box
+    core.step(0, box.facet_center(facet) + 0.02 * (box.center - box.facet_center(facet)), a, p, None)   # crossing
+    return core.step(DT_NS, None, a, p, None)
+
+
 def test_blind_open_loop_schedule_and_events(world):
     s, a, p = world
     core = ControllerCore(s)
-    # Walk the nominal route until the tile just before the blind region.
-    route = p.route
-    first_blind = next(i for i, t in enumerate(route) if a.tiles[t].blind)
-    last_obs = route[first_blind - 1]
-    facet, _ = p.actions[last_obs]
-    box = a.tiles[last_obs].box
-    x = box.facet_center(facet) + 0.02 * (box.center - box.facet_center(facet))   # about to cross
-    core.step(0, x, a, p, None)
-    blind = core.step(DT_NS, None, a, p, None)
+    blind = _go_blind(core, a, p)
     assert blind.mode is Mode.BLIND_OPEN_LOOP and blind.tile_blind
     assert any(e["event"] == "sight_lost" for e in blind.events)
     assert core.schedule is not None and core.schedule.n_steps >= 1
@@ -83,6 +85,31 @@ def test_blind_open_loop_schedule_and_events(world):
     back = core.step(2 * DT_NS, a.tiles[other].box.center, a, p, None)
     assert any(e["event"] == "unintended_transition" and e["expected_tile"] == expected for e in back.events)
     assert any(e["event"] == "sight_regained" for e in back.events)
+
+
+def test_sight_regained_in_a_split_expected_tile_is_intended(world):
+    """The exit tile may be refined on the very step sight returns: inside its old box is intended."""
+    import dataclasses
+
+    from blind_planner.geometry import Box
+
+    s, a, p = world
+    core = ControllerCore(s)
+    _go_blind(core, a, p)
+    expected = core.expected_exit_tile
+    old = a.tiles[expected].box
+    # the expected tile split in two halves along axis 0, with new ids
+    mid = 0.5 * (old.lo[0] + old.hi[0])
+    lo_half = Box(old.lo, np.array([mid, *old.hi[1:]]))
+    hi_half = Box(np.array([mid, *old.lo[1:]]), old.hi)
+    tiles = {k: v for k, v in a.tiles.items() if k != expected}
+    new_ids = (max(a.tiles) + 1, max(a.tiles) + 2)
+    for tid, half in zip(new_ids, (lo_half, hi_half)):
+        tiles[tid] = dataclasses.replace(a.tiles[expected], tile_id=tid, box=half)
+    split = dataclasses.replace(a, version=a.version + 1, tiles=tiles)
+    back = core.step(2 * DT_NS, hi_half.center, split, p, None)
+    assert back.tile == new_ids[1] and any(e["event"] == "sight_regained" for e in back.events)
+    assert not any(e["event"] == "unintended_transition" for e in back.events)
 
 
 def test_watchdog_fires_when_blind_too_long(world):

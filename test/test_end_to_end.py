@@ -72,7 +72,7 @@ def test_gate_blinded_the_controller(runs):
 #: metrics.json fields that come from the steps (not from wall clocks, processes or message counts).
 STEP_METRICS = ("success", "result", "failure_reason", "traversal_time_s", "blind_time_s", "blind_steps",
                 "blind_tiles_entered", "blind_tiles_entered_source", "blind_region_entries", "tiles_visited",
-                "replans", "identified_tiles", "unintended_transitions", "status_errors", "final_error_m",
+                "replans", "identified_tiles", "dropouts", "unintended_transitions", "status_errors", "final_error_m",
                 "final_position", "sim_time_s", "steps", "trajectory_rows")
 
 
@@ -89,10 +89,9 @@ def test_ros_run_matches_the_in_process_loop(runs, tmp_path):
     assert len(rows) == reference["steps"] > 50 and {r["mode"] for r in rows} >= {"IDENTIFY", "BLIND_OPEN_LOOP"}
     ros_events = [(e["event"], e["stamp_ns"]) for e in read_events(base / "a" / "events.jsonl")]
     local_events = [(e["event"], e["stamp_ns"]) for e in read_events(tmp_path / "in_process" / "events.jsonl")]
-    # Only the ROS run has a goal message (the orchestrator publishes it, the planner accepts it at step 0);
-    # the in-process planner starts from the scenario's target. Everything else is the same.
-    assert ros_events[0] == ("goal_published", None) and ("goal_accepted", 0) in ros_events
-    assert [e for e in ros_events if e[0] not in ("goal_published", "goal_accepted")] == local_events
+    # Only the ROS run has a goal message (the orchestrator publishes the target; the planner re-confirms
+    # the goal it already had, which is no event). Everything else is the same.
+    assert ros_events[0] == ("goal_published", None) and ros_events[1:] == local_events
 
 
 def test_two_lockstep_runs_are_identical(runs):
@@ -133,9 +132,29 @@ def test_a_scheduled_goal_change_is_followed_identically_under_ros(tmp_path):
     ros_csv, local_csv = (tmp_path / d / "trajectory.csv" for d in ("ros", "in_process"))
     assert ros_csv.read_bytes() == local_csv.read_bytes()
     assert {k: ros[k] for k in STEP_METRICS} == {k: local.metrics[k] for k in STEP_METRICS}
-    accepted = [e for e in read_events(tmp_path / "ros" / "events.jsonl") if e["event"] == "goal_accepted"]
-    assert [(e["stamp_ns"], e["goal"]) for e in accepted] == [(0, [0.5, -3.0]), (1_000_000_000, [-3.0, -2.5])]
-    assert "goal [-3.0, -2.5]: partition refined toward it from step t = 1 s" in (
-        tmp_path / "ros" / "logs" / "identification.log").read_text()
-    steps = [r.split(",") for r in (tmp_path / "ros" / "trajectory.csv").read_text().splitlines()[1:]]
-    assert float(steps[20][0]) == 1.0 and ros["traversal_time_s"] > 1.0
+    ros_events = read_events(tmp_path / "ros" / "events.jsonl")
+    assert [(e["event"], e["stamp_ns"]) for e in ros_events if e["event"] != "goal_published"] == [
+        (e["event"], e["stamp_ns"]) for e in read_events(tmp_path / "in_process" / "events.jsonl")]
+    # the switch happens at the step of t = 1 s: accepted, refined toward, and replanned for there
+    assert [(e["stamp_ns"], e["goal"]) for e in ros_events if e["event"] in ("goal_accepted", "goal_applied")] == [
+        (1_000_000_000, [-3.0, -2.5])] * 2
+    replans = [e for e in ros_events if e["event"] == "replanned"]
+    before = [e for e in replans if e["stamp_ns"] < 1_000_000_000]
+    at = [e for e in replans if e["stamp_ns"] == 1_000_000_000]
+    assert before and at and at[0]["route"][-1] != before[-1]["route"][-1]   # a new goal tile
+
+
+def test_dropouts_under_ros_equal_the_in_process_loop(tmp_path):
+    """Gate drops with dead reckoning: both dropout trackers (identification, controller) decide the same
+    under ROS as in process, so the runs stay equal byte for byte."""
+    sets = ["gate.drop_probability=0.05", "control.max_dropout_steps=3"]
+    proc = _run(tmp_path / "ros", *[a for s in sets for a in ("--set", s)])
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    local = run_to_folder(Scenario.load(SCENARIO, sets), tmp_path / "in_process")
+    ros_csv, local_csv = (tmp_path / d / "trajectory.csv" for d in ("ros", "in_process"))
+    assert ros_csv.read_bytes() == local_csv.read_bytes()
+    ros = json.loads((tmp_path / "ros" / "metrics.json").read_text())
+    assert {k: ros[k] for k in STEP_METRICS} == {k: local.metrics[k] for k in STEP_METRICS}
+    assert ros["dropouts"] >= 1 and ros["dropouts"] == local.metrics["dropouts"]
+    names = [e["event"] for e in read_events(tmp_path / "ros" / "events.jsonl")]
+    assert names.count("dropout") == ros["dropouts"] == names.count("dropout_recovered")

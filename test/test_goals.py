@@ -28,16 +28,22 @@ def test_goal_problem_accepts_a_goal_on_the_workspace_boundary():
 
 
 def test_schedule_releases_each_goal_at_its_step():
-    s = GoalSchedule()
-    a = s.offer([1.0, 1.0], 5 * DT, next_step_ns=2 * DT)        # ahead of time
-    b = s.offer([2.0, 2.0], 0, next_step_ns=2 * DT)             # unstamped: the next step
-    c = s.offer([3.0, 3.0], 1 * DT, next_step_ns=2 * DT)        # its step has passed: late
-    assert (a.effective_ns, a.late) == (5 * DT, False)
+    s = GoalSchedule(horizon_ns=100 * DT)
+    a = s.offer([1.0, 1.0], 5 * DT, next_step_ns=2 * DT, processed_ns=1 * DT)         # ahead of time
+    b = s.offer([2.0, 2.0], 0, next_step_ns=2 * DT, processed_ns=1 * DT)              # unstamped: next step
+    c = s.offer([3.0, 3.0], 1 * DT, next_step_ns=2 * DT, processed_ns=1 * DT)         # step 1 is done: late
+    d = s.offer([4.0, 4.0], 1 * DT + DT // 2, next_step_ns=2 * DT, processed_ns=1 * DT)   # between steps: on time
+    w = s.offer([5.0, 5.0], 10**18, next_step_ns=2 * DT, processed_ns=1 * DT)         # wall-clock stamp
+    assert (a.effective_ns, a.late, a.wall_clock) == (5 * DT, False, False)
     assert (b.effective_ns, b.late) == (2 * DT, False) and (c.effective_ns, c.late) == (2 * DT, True)
+    assert (d.effective_ns, d.late) == (1 * DT + DT // 2, False)
+    assert (w.effective_ns, w.late, w.wall_clock) == (2 * DT, False, True)
     assert s.due(1 * DT) is None
-    got = s.due(2 * DT)      # b and c both hold from step 2: the later arrival wins
-    assert got.goal.tolist() == [3.0, 3.0] and len(s) == 1
+    got = s.due(2 * DT)      # d, b, c, w all hold from step 2: the latest arrival among equal stamps wins
+    assert got.goal.tolist() == [5.0, 5.0] and len(s) == 1
     assert s.due(4 * DT) is None and s.due(7 * DT).goal.tolist() == [1.0, 1.0] and len(s) == 0
+    first = GoalSchedule().offer([0.0, 0.0], 3, next_step_ns=0)   # nothing processed yet: never late
+    assert (first.effective_ns, first.late) == (3, False)
     with pytest.raises(ValueError, match=">= 0"):
         s.offer([0.0, 0.0], -1, 0)
 
@@ -85,7 +91,18 @@ def test_tracker_follows_each_goal_from_its_step(tmp_path):
     assert tracker.ended and tracker.result.value == "succeeded"
     m = tracker.close()
     assert m["final_error_m"] == 0.0
-    assert not (tmp_path / "events.jsonl").exists()     # no run folder: nothing written
+    assert [(e["event"], e["stamp_ns"]) for e in tracker.events.records()] == [
+        ("goal_accepted", 2 * DT), ("target_reached", 2 * DT), ("run_end_decided", 2 * DT), ("run_end", 2 * DT)]
+    assert list(tmp_path.iterdir()) == []     # no run folder given: nothing written
+
+
+def test_tracker_records_no_event_for_a_goal_that_changes_nothing():
+    scenario = Scenario.load("config/ci_small.yaml")
+    tracker = RunTracker(scenario, None)
+    # the orchestrator's target, accepted at step 0 or 1 depending on timing: the same record either way
+    tracker.on_status({"node": "ssp_planner", "event": "goal_accepted", "goal": scenario.target.tolist(),
+                       "stamp_ns": DT})
+    assert tracker.events.records() == []
 
 
 def test_identification_refines_toward_the_goal_at_its_step():
@@ -105,3 +122,20 @@ def test_identification_refines_toward_the_goal_at_its_step():
     assert outs[2].abstraction is not None       # re-targeted even where no tile changed
     assert outs[2].abstraction.target_tile == core.builder.partition.locate(goal)
     assert outs[0].abstraction.target_tile == core.builder.partition.locate(scenario.target)
+
+
+def test_identification_waits_for_a_pose_to_apply_a_goal():
+    from blind_planner.identification_core import IdentificationCore
+
+    scenario = Scenario.load("config/ci_small.yaml")
+    core = IdentificationCore(scenario)
+    goal = np.array([-3.0, -2.5])
+    core.request_goal(goal, 1 * DT)
+    x, u = scenario.start, np.zeros(2)
+    core.step(0, x, None)
+    blind = core.step(1 * DT, None, u)              # due now, but no pose: no tile is split under a gap
+    assert not [e for e in blind.events if e["event"] == "goal_applied"]
+    assert core.builder.target.tolist() == scenario.target.tolist()
+    seen = core.step(2 * DT, x, u)
+    assert [e["goal"] for e in seen.events if e["event"] == "goal_applied"] == [goal.tolist()]
+    assert core.builder.target.tolist() == goal.tolist()

@@ -118,11 +118,20 @@ def test_planner_node_accepts_and_rejects_goals(node_processes, ros_harness, tmp
     n = len(events())
     volatile_pub.publish(state_to_pose([-2.5, -2.0], 2_000_000_000))
     assert h.spin_until(lambda: len(events()) > n, 20.0), proc.output()
+    # The first goal again (a new message with the same content, as `ros2 topic pub` sends), and a goal
+    # stamped with wall-clock time as RViz does: both are heard, the latter read as unset.
+    for pub, goal, stamp in ((goal_pub, [-3.0, -2.5], 0), (volatile_pub, [-2.0, -2.0], 1_765_000_000 * 10**9)):
+        n = len(events())
+        pub.publish(state_to_pose(goal, stamp))
+        assert h.spin_until(lambda n=n: len(events()) > n, 20.0), proc.output()
     h.spin_for(1.0)   # a second delivery of a latched goal (it reaches both subscriptions) would show here
     kinds = [(e.get("event"), e.get("goal")) for e in events()]
     assert kinds[0][0] == "goal_rejected" and kinds[1][0] == "goal_rejected"
     assert kinds[2] == ("goal_accepted", [-3.0, -2.5]) and events()[2]["stamp_ns"] == 0
     assert kinds[3] == ("goal_accepted", [-2.5, -2.0]) and events()[3]["stamp_ns"] == 2_000_000_000
-    assert len(kinds) == 4, kinds
+    assert kinds[4] == ("goal_accepted", [-3.0, -2.5])
+    assert kinds[5] == ("goal_accepted", [-2.0, -2.0]) and events()[5]["wall_clock"] is True
+    assert events()[5]["stamp_ns"] == 0 and events()[5]["level"] == "warn"
+    assert len(kinds) == 6, kinds
     assert "outside the workspace" in events()[0]["reason"] and "blind region" in events()[1]["reason"]
     assert proc.alive()

@@ -58,29 +58,28 @@ GOAL_VOLATILE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=GOAL_DEPTH
                                reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
 
 
-def once_per_message(callback: Callable, key: Callable = lambda m: m, remember: int = 8) -> Callable:
-    """Wrap ``callback`` so that a message whose ``key`` equals one of the last ``remember`` is dropped.
+def once_per_message(callback: Callable) -> Callable:
+    """Wrap a one-argument ``callback`` for one topic subscribed twice (latched and volatile).
 
-    For one topic subscribed twice (latched and volatile): a latched publisher reaches both.
+    A latched publisher's message reaches both subscriptions; it is passed on once. A sample is
+    known by its source timestamp, publication sequence number and bytes (rclpy's message info),
+    so the same goal published again later is a new message and is passed on.
     """
-    recent: collections.deque = collections.deque(maxlen=remember)
+    recent: collections.deque = collections.deque(maxlen=GOAL_DEPTH)
 
-    def deduplicated(msg) -> None:
-        k = key(msg)
-        if k in recent:
+    def deduplicated(msg, info) -> None:
+        data = msg if isinstance(msg, bytes) else serialize_message(msg)
+        key = (info.get("source_timestamp"), info.get("publication_sequence_number"), data)
+        if key in recent:
             return
-        recent.append(k)
+        recent.append(key)
         callback(msg)
     return deduplicated
 
 
 def subscribe_goal(node: Node, callback: Callable) -> None:
-    """Subscribe ``goal_pose`` for latched and volatile publishers alike, each message once.
-
-    A message equal to a recent one (same header and pose) is delivered once; publishing the same
-    goal again changes nothing anyway.
-    """
-    once = once_per_message(callback, key=serialize_message, remember=GOAL_DEPTH)
+    """Subscribe ``goal_pose`` for latched and volatile publishers alike, each message once."""
+    once = once_per_message(callback)
     node.create_subscription(PoseStamped, GOAL_POSE, once, GOAL_LATCHED_QOS)
     node.create_subscription(PoseStamped, GOAL_POSE, once, GOAL_VOLATILE_QOS)
 

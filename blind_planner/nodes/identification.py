@@ -72,8 +72,8 @@ class Identification(StepNode, Node):
         if reason is not None:
             self.get_logger().info(f"ignored goal {goal.tolist()}: {reason}")
         else:
-            self.get_logger().info(f"goal {goal.tolist()}: partition refined toward it from step "
-                                   f"t = {scheduled.effective_ns / 1e9:g} s")
+            self.get_logger().info(f"goal {goal.tolist()}: the partition is refined toward it from the first "
+                                   f"step with a pose at t >= {scheduled.effective_ns / 1e9:g} s")
 
     def _on_cmd(self, msg: TwistStamped) -> None:
         try:

@@ -7,8 +7,8 @@ with a pose and on each new abstraction, then publishes the policy
 centres and facet midpoints), tile markers, and its tick ``blind_planner/planner_tick``
 ``{stamp_ns, policy_version}``. A goal on ``goal_pose`` is checked (outside the workspace or in a
 blind region: rejected with a logged reason and a status ``event: goal_rejected``, not planned);
-an accepted goal (status ``goal_accepted`` with the step it holds from) is planned for from the
-step its header stamp names (stamp 0: the next step; see :mod:`blind_planner.goals`), and the policy
+an accepted goal (status ``goal_accepted`` with the stamp it holds from) is planned for from the
+step its header stamp names (stamp 0 or wall-clock: the next step; see :mod:`blind_planner.goals`), and the policy
 carries it to the controller. A stamped goal sent ahead of its time keeps a lockstep run
 deterministic.
 """
@@ -81,11 +81,16 @@ class SspPlanner(StepNode, Node):
         if scheduled.late:
             self.get_logger().warning(f"goal {goal.tolist()} stamped t = {scheduled.requested_ns / 1e9:g} s arrived "
                                       f"late; it holds from step t = {at:g} s")
+        elif scheduled.wall_clock:
+            self.get_logger().warning(f"goal {goal.tolist()}: stamp {scheduled.requested_ns} ns is beyond "
+                                      f"sim.max_sim_time (wall-clock time?); read as unset, it holds from "
+                                      f"step t = {at:g} s")
         else:
-            self.get_logger().info(f"goal {goal.tolist()} holds from step t = {at:g} s")
-        self.publish_status("warn" if scheduled.late else "ok", event="goal_accepted", goal=goal.tolist(),
-                            stamp_ns=scheduled.effective_ns, requested_ns=scheduled.requested_ns,
-                            late=scheduled.late)
+            self.get_logger().info(f"goal {goal.tolist()} holds from step t >= {at:g} s")
+        self.publish_status("warn" if scheduled.late or scheduled.wall_clock else "ok", event="goal_accepted",
+                            goal=goal.tolist(), stamp_ns=scheduled.effective_ns,
+                            requested_ns=scheduled.requested_ns, late=scheduled.late,
+                            wall_clock=scheduled.wall_clock)
 
     def _on_tick(self, msg: String) -> None:
         d = self.decode_tick(msg, IDENTIFICATION_TICK, ("observed", "abstraction_version"))
