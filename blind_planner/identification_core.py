@@ -20,7 +20,8 @@ The very first identification has no prior: its probes cannot cancel the drift, 
 leave the start tile before the fit is ready. That identifier then keeps going across the tile
 boundary until it is ready and its model is assigned to the tile where it started. Later ones have
 a prior (drift cancelled from the first step); if the robot still leaves the tile, the identifier
-is dropped and the new tile gets its own.
+is paused (its samples kept) and resumed when the robot re-enters the tile, and the new tile gets
+its own.
 
 Short dropouts (``control.max_dropout_steps``, :mod:`blind_planner.dropout`): a missing pose that
 the tracker classes as a dropout is not sight loss. The identifier (and the driving-phase one) is
@@ -78,6 +79,8 @@ class IdentificationCore:
         self.next_step_ns = 0
         self.processed_ns: int | None = None      # the last step processed
         self.pending_goal: np.ndarray | None = None   # due while there was no pose: applied at the next one
+        #: identifiers (with a prior) of tiles left before their fit was ready, resumed on re-entry
+        self.paused: dict[int, OnlineIdentifier] = {}
 
     def request_goal(self, goal, stamp_ns: int = 0) -> tuple[str | None, ScheduledGoal | None]:
         """Queue a goal from ``goal_pose`` (same rule as the planner, :mod:`blind_planner.goals`)."""
@@ -168,9 +171,17 @@ class IdentificationCore:
             if (self.identifier is not None and self.identifier_tile != tile
                     and self.identifier.prior is not None):
                 # With a prior the drift is cancelled from the first step, so a new tile gets its own
-                # identifier; only the very first (prior-less) identification runs across tiles.
-                events.append({"event": "identification_abandoned", "tile": self.identifier_tile})
+                # identifier; only the very first (prior-less) identification runs across tiles. The
+                # samples gathered so far are kept: a re-entry resumes them (a tile at the edge of the
+                # control authority may be left several times before its fit is ready).
+                events.append({"event": "identification_paused", "tile": self.identifier_tile,
+                               "steps": self.identifier.n_steps})
+                self.paused[self.identifier_tile] = self.identifier
                 self.identifier = None
+            if (self.identifier is None and tile in self.paused and tile not in self.builder.models
+                    and tile in self.builder.partition):
+                self.identifier, self.identifier_tile = self.paused.pop(tile), tile
+                events.append({"event": "identification_resumed", "tile": tile, "steps": self.identifier.n_steps})
             if (self.identifier is None and tile not in self.builder.models
                     and not self.builder.partition.is_blind(tile)):
                 self._start_identifier(tile)

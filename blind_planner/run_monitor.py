@@ -54,16 +54,20 @@ def _topic_table() -> list[tuple[str, type, str, str]]:
         (c.PLAN, PathMsg, "latched", ""),
         (c.ABSTRACTION, String, "latched", ""),
         (c.POLICY, String, "latched", ""),
-        (c.STATUS, String, "status", "status"),
+        (c.STATUS, String, "record", "status"),
         (c.GATE_TICK, String, "step", "gate_tick"),
         (c.IDENTIFICATION_TICK, String, "step", ""),
         (c.PLANNER_TICK, String, "step", ""),
-        (c.CONTROLLER_STATE, String, "step", "controller_state"),
+        (c.CONTROLLER_STATE, String, "record", "controller_state"),
     ]
 
 
 #: goal_pose gets a volatile subscription beside the latched one: only it matches volatile publishers.
-_QOS = {"step": c.STEP_QOS, "latched": c.LATCHED_QOS, "status": c.STATUS_QOS, "goal": c.GOAL_VOLATILE_QOS}
+#: status / controller_state: volatile (any publisher) and transient local (history of our nodes).
+_QOS = {"step": c.STEP_QOS, "latched": c.LATCHED_QOS, "goal": c.GOAL_VOLATILE_QOS, "record": c.STEP_QOS}
+#: Topics subscribed a second time, transient local: the goals, and the run record's event streams
+#: (status, controller_state; their publishers keep a history, so a late match loses nothing).
+_SECOND_QOS = {"goal": c.GOAL_LATCHED_QOS, "record": c.RECORD_QOS}
 
 
 class RunMonitor(Node):
@@ -87,9 +91,9 @@ class RunMonitor(Node):
             resolved = self.resolve_topic_name(topic)
             handler = getattr(self, f"_on_{role}") if role else None
             callback = self._make_callback(resolved, cls, handler)
-            if qos_name == "goal":   # latched and volatile goal publishers alike (see nodes.common.subscribe_goal)
-                callback = c.once_per_message(callback)
-                self.create_subscription(cls, topic, callback, c.GOAL_LATCHED_QOS, raw=True)
+            if qos_name in _SECOND_QOS:   # transient-local and volatile publishers alike, each message once
+                callback = c.once_per_message(callback, remember=1024)
+                self.create_subscription(cls, topic, callback, _SECOND_QOS[qos_name], raw=True)
             self._subs[resolved] = self.create_subscription(cls, topic, callback, _QOS[qos_name], raw=True)
             bag_topics[resolved] = (msgtype_name(cls), qos_name in ("latched", "goal"))  # goals replay latched
             self.received[resolved] = 0

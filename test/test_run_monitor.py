@@ -240,3 +240,43 @@ def test_monitor_node_records_synthetic_run(scenario, tmp_path, ros_context):
         assert counts[resolved[topic]] == n == received[resolved[topic]]
     assert counts["/goal_pose"] == 1
     assert counts["/ground_truth/pose"] == 6  # the resend is in the bag, not in the trajectory
+
+
+def test_monitor_matching_late_still_gets_the_record_streams_once(scenario, tmp_path, ros_context):
+    """status and controller_state keep a history (RECORD_QOS): a monitor that matches after the first
+    steps (discovery under CPU load) gets them, and each message once although both of its
+    subscriptions (transient local and volatile) match such a publisher."""
+    feeder = Node("record_feeder", context=ros_context)
+    executor = SingleThreadedExecutor(context=ros_context)
+    executor.add_node(feeder)
+    monitor = None
+    try:
+        state_pub = feeder.create_publisher(String, c.CONTROLLER_STATE, c.RECORD_QOS)
+        status_pub = feeder.create_publisher(String, c.STATUS, c.RECORD_QOS)
+
+        def state(k):
+            return encode_json("blind_planner/status", {"node": "controller", "kind": "controller_state",
+                                                        "stamp_ns": k * DT, "mode": "REACH", "tile": f"t{k}",
+                                                        "tile_blind": False})
+        for k in range(3):       # before any monitor exists
+            state_pub.publish(state(k))
+        status_pub.publish(encode_json("blind_planner/status", STATUSES[0]))
+        tracker = RunTracker(scenario, tmp_path)
+        monitor = RunMonitor(scenario, tracker, tmp_path / "bag", context=ros_context)
+        executor.add_node(monitor)
+        topic = monitor.resolve_topic_name(c.CONTROLLER_STATE)
+        assert _spin_until(executor, lambda: monitor.received[topic] == 3, 10.0), monitor.received
+        assert _spin_until(executor, lambda: state_pub.get_subscription_count() >= 2, 10.0)
+        for k in range(3, 5):    # live: reaches both subscriptions
+            state_pub.publish(state(k))
+        assert _spin_until(executor, lambda: monitor.received[topic] == 5, 10.0), monitor.received
+        executor.spin_once(timeout_sec=0.3)
+        assert monitor.received[topic] == 5 and monitor.received[monitor.resolve_topic_name(c.STATUS)] == 1
+        assert tracker.tiles_visited == [f"t{k}" for k in range(5)] and tracker.replans == 1
+        monitor.close()
+        tracker.close()
+    finally:
+        executor.shutdown(timeout_sec=1.0)
+        if monitor is not None:
+            monitor.destroy_node()
+        feeder.destroy_node()

@@ -47,6 +47,10 @@ LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=R
 #: Status messages.
 STATUS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.VOLATILE)
+#: The run record's event streams (status, controller_state): kept for late joiners, so that a monitor
+#: whose subscription matches after the first steps (discovery under CPU load) still gets them.
+RECORD_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
 #: goal_pose keeps up to this many goals for late joiners: the scenario's target and its goal changes.
 GOAL_DEPTH = 64
 #: goal_pose from latched publishers (the orchestrator: the target and every scheduled goal change).
@@ -58,14 +62,15 @@ GOAL_VOLATILE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=GOAL_DEPTH
                                reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
 
 
-def once_per_message(callback: Callable) -> Callable:
-    """Wrap a one-argument ``callback`` for one topic subscribed twice (latched and volatile).
+def once_per_message(callback: Callable, remember: int = GOAL_DEPTH) -> Callable:
+    """Wrap a one-argument ``callback`` for one topic subscribed twice (transient local and volatile).
 
-    A latched publisher's message reaches both subscriptions; it is passed on once. A sample is
-    known by its source timestamp, publication sequence number and bytes (rclpy's message info),
-    so the same goal published again later is a new message and is passed on.
+    A transient-local publisher's message reaches both subscriptions; it is passed on once. A sample
+    is known by its source timestamp, publication sequence number and bytes (rclpy's message info),
+    so the same content published again later is a new message and is passed on. ``remember``: how
+    many recent samples are kept to compare with.
     """
-    recent: collections.deque = collections.deque(maxlen=GOAL_DEPTH)
+    recent: collections.deque = collections.deque(maxlen=remember)
 
     def deduplicated(msg, info) -> None:
         data = msg if isinstance(msg, bytes) else serialize_message(msg)

@@ -27,6 +27,7 @@ from .common import (
     PLANNER_TICK,
     POLICY,
     POSE,
+    RECORD_QOS,
     STEP_QOS,
     run_node,
 )
@@ -43,7 +44,7 @@ class Controller(StepNode, Node):
         self.ident_ticks, self.plan_ticks = StampBuffer(), StampBuffer()
         self.policies: dict[int, Policy] = {}
         self.cmd_pub = self.create_publisher(TwistStamped, CMD_VEL, STEP_QOS)
-        self.state_pub = self.create_publisher(String, CONTROLLER_STATE, STEP_QOS)
+        self.state_pub = self.create_publisher(String, CONTROLLER_STATE, RECORD_QOS)
         self.create_subscription(String, IDENTIFICATION_TICK, self._on_ident_tick, STEP_QOS)
         self.create_subscription(String, PLANNER_TICK, self._on_plan_tick, STEP_QOS)
         self.create_subscription(PoseStamped, POSE, self.on_pose, STEP_QOS)

@@ -72,7 +72,7 @@ class StepNode:
     def init_step_node(self) -> None:
         from std_msgs.msg import String
 
-        from .common import STATUS, STATUS_QOS, load_scenario_parameter
+        from .common import RECORD_QOS, STATUS, load_scenario_parameter
 
         self.scenario = load_scenario_parameter(self)
         self.dt_ns = self.scenario.period_ns
@@ -81,7 +81,7 @@ class StepNode:
         self.abstractions: dict = {}
         self.next_stamp = 0
         self.repeats = RepeatCache()
-        self.status_pub = self.create_publisher(String, STATUS, STATUS_QOS)
+        self.status_pub = self.create_publisher(String, STATUS, RECORD_QOS)
 
     def decode(self, msg, schema: str, topic: str) -> dict | None:
         """Decode a JSON document; log and drop it (None) when it is invalid."""

@@ -30,7 +30,16 @@ from msg_adapters import encode_json, pose_to_state
 
 from ..errors import ConfigError, MessageError
 from ..gate_core import GateCore
-from .common import GATE_TICK, GROUND_TRUTH_POSE, POSE, STATUS, STATUS_QOS, STEP_QOS, load_scenario_parameter, run_node
+from .common import (
+    GATE_TICK,
+    GROUND_TRUTH_POSE,
+    POSE,
+    RECORD_QOS,
+    STATUS,
+    STEP_QOS,
+    load_scenario_parameter,
+    run_node,
+)
 
 NODE_NAME = "observation_gate"
 TICK_SCHEMA = "blind_planner/tick"
@@ -68,7 +77,7 @@ class ObservationGate(Node):
 
         self.pose_pub = self.create_publisher(PoseStamped, POSE, STEP_QOS)
         self.tick_pub = self.create_publisher(String, GATE_TICK, STEP_QOS)
-        self.status_pub = self.create_publisher(String, STATUS, STATUS_QOS)
+        self.status_pub = self.create_publisher(String, STATUS, RECORD_QOS)
         self.sub = self.create_subscription(PoseStamped, GROUND_TRUTH_POSE, self._on_pose, STEP_QOS)
         self.status_timer = self.create_timer(STATUS_PERIOD_S / 2.0, self._status_tick,
                                               clock=Clock(clock_type=ClockType.STEADY_TIME))

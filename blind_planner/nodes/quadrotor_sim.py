@@ -46,8 +46,8 @@ from .common import (
     CMD_VEL,
     GROUND_TRUTH_ODOM,
     GROUND_TRUTH_POSE,
+    RECORD_QOS,
     STATUS,
-    STATUS_QOS,
     STEP_QOS,
     load_scenario_parameter,
     run_node,
@@ -109,7 +109,7 @@ class QuadrotorSim(Node):
         self.pose_pub = self.create_publisher(PoseStamped, GROUND_TRUTH_POSE, STEP_QOS)
         self.odom_pub = self.create_publisher(Odometry, GROUND_TRUTH_ODOM, STEP_QOS)
         self.applied_pub = self.create_publisher(TwistStamped, APPLIED_CMD, STEP_QOS)
-        self.status_pub = self.create_publisher(String, STATUS, STATUS_QOS)
+        self.status_pub = self.create_publisher(String, STATUS, RECORD_QOS)
         self.cmd_sub = self.create_subscription(TwistStamped, CMD_VEL, self._on_cmd, STEP_QOS)
 
         steady = Clock(clock_type=ClockType.STEADY_TIME)
