@@ -58,13 +58,16 @@ EVENT_ORDER = {
     "node_died": 4,
 }
 DEFAULT_EVENT_RANK = 2
-TERMINAL_EVENTS = {"run_end_decided": 1, "run_end": 2}
+#: The run's start (the orchestrator's, no sim time: how many steps ran before it depends on the
+#: wall clock) always comes first, its end always last.
+TERMINAL_EVENTS = {"recorder_unmatched": -2, "goal_published": -1, "run_end_decided": 1, "run_end": 2}
 #: Events stamped with a future step (when they take effect): an unstamped event never inherits it.
 SCHEDULED_EVENTS = {"goal_accepted"}
 
 
 def event_sort_key(record: dict, stamp: int, seq: int) -> tuple:
-    """Key of a closed events.jsonl line: terminal events last, then stamp, stream rank, node, arrival."""
+    """Key of a closed events.jsonl line: start events first and end events last, then stamp, stream
+    rank, node, arrival."""
     name = record.get("event")
     return (TERMINAL_EVENTS.get(name, 0), stamp, EVENT_ORDER.get(name, DEFAULT_EVENT_RANK),
             str(record.get("node", "")), seq)
@@ -78,8 +81,10 @@ class EventLog:
     run that dies keeps what it saw. :meth:`close` rewrites the file (temporary file and rename) in
     stamp order: the streams of a ROS run arrive interleaved in a wall-clock-dependent way, and
     the closed file of a lockstep run must not depend on it. Ties on one stamp go by
-    :data:`EVENT_ORDER`, then node name, then arrival; an event without a stamp keeps the place
-    as if it had the stamp of the event before it; ``run_end_decided`` and ``run_end`` are always last.
+    :data:`EVENT_ORDER`, then node name, then arrival; an event without a stamp sorts as if it had
+    the stamp of the event before it (not of a :data:`SCHEDULED_EVENTS` one); the run's start
+    (``recorder_unmatched``, ``goal_published``) is always first, its end (``run_end_decided``,
+    ``run_end``) last (:data:`TERMINAL_EVENTS`).
     """
 
     def __init__(self, path: str | Path | None, sort_on_close: bool = True):

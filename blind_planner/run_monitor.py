@@ -49,13 +49,13 @@ def _topic_table() -> list[tuple[str, type, str, str]]:
         (c.GROUND_TRUTH_ODOM, Odometry, "step", ""),
         (c.POSE, PoseStamped, "step", ""),
         (c.CMD_VEL, TwistStamped, "step", ""),
-        (c.APPLIED_CMD, TwistStamped, "step", "applied_cmd"),
+        (c.APPLIED_CMD, TwistStamped, "record", "applied_cmd"),
         (c.GOAL_POSE, PoseStamped, "goal", ""),
         (c.PLAN, PathMsg, "latched", ""),
         (c.ABSTRACTION, String, "latched", ""),
         (c.POLICY, String, "latched", ""),
         (c.STATUS, String, "record", "status"),
-        (c.GATE_TICK, String, "step", "gate_tick"),
+        (c.GATE_TICK, String, "record", "gate_tick"),
         (c.IDENTIFICATION_TICK, String, "step", ""),
         (c.PLANNER_TICK, String, "step", ""),
         (c.CONTROLLER_STATE, String, "record", "controller_state"),
@@ -63,10 +63,11 @@ def _topic_table() -> list[tuple[str, type, str, str]]:
 
 
 #: goal_pose gets a volatile subscription beside the latched one: only it matches volatile publishers.
-#: status / controller_state: volatile (any publisher) and transient local (history of our nodes).
+#: The run record's streams (status, controller_state, gate_tick, applied_cmd): volatile (any
+#: publisher) and transient local (the history our nodes keep, RECORD_QOS).
 _QOS = {"step": c.STEP_QOS, "latched": c.LATCHED_QOS, "goal": c.GOAL_VOLATILE_QOS, "record": c.STEP_QOS}
 #: Topics subscribed a second time, transient local: the goals, and the run record's event streams
-#: (status, controller_state; their publishers keep a history, so a late match loses nothing).
+#: (their publishers keep a history, so a late match loses nothing).
 _SECOND_QOS = {"goal": c.GOAL_LATCHED_QOS, "record": c.RECORD_QOS}
 
 

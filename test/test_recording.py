@@ -186,3 +186,13 @@ def test_bag_round_trip_counts_and_content(tmp_path):
     assert poses[3].header.stamp.nanosec == 150_000_000 and poses[3].pose.position.z == 1.0
     assert status[0].data == "hello"
     assert goal_qos[0].durability.name == "TRANSIENT_LOCAL"
+
+
+def test_event_log_puts_the_runs_start_first_whenever_it_was_written(tmp_path):
+    # the orchestrator publishes the goal after it has seen the first step(s): how many depends on timing
+    log = EventLog(tmp_path / "e.jsonl")
+    _emit_all(log, [("tile_entered", 0, {}), ("mode_changed", DT, {}), ("goal_published", None, {}),
+                    ("sight_lost", 2 * DT, {})])
+    log.close()
+    assert [e["event"] for e in read_events(tmp_path / "e.jsonl")] == [
+        "goal_published", "tile_entered", "mode_changed", "sight_lost"]

@@ -76,7 +76,7 @@ class ObservationGate(Node):
         self._last_status = -math.inf
 
         self.pose_pub = self.create_publisher(PoseStamped, POSE, STEP_QOS)
-        self.tick_pub = self.create_publisher(String, GATE_TICK, STEP_QOS)
+        self.tick_pub = self.create_publisher(String, GATE_TICK, RECORD_QOS)   # kept for a late-matching monitor
         self.status_pub = self.create_publisher(String, STATUS, RECORD_QOS)
         self.sub = self.create_subscription(PoseStamped, GROUND_TRUTH_POSE, self._on_pose, STEP_QOS)
         self.status_timer = self.create_timer(STATUS_PERIOD_S / 2.0, self._status_tick,

@@ -108,7 +108,7 @@ class QuadrotorSim(Node):
         self.clock_pub = self.create_publisher(ClockMsg, CLOCK, STEP_QOS)
         self.pose_pub = self.create_publisher(PoseStamped, GROUND_TRUTH_POSE, STEP_QOS)
         self.odom_pub = self.create_publisher(Odometry, GROUND_TRUTH_ODOM, STEP_QOS)
-        self.applied_pub = self.create_publisher(TwistStamped, APPLIED_CMD, STEP_QOS)
+        self.applied_pub = self.create_publisher(TwistStamped, APPLIED_CMD, RECORD_QOS)   # kept for a late monitor
         self.status_pub = self.create_publisher(String, STATUS, RECORD_QOS)
         self.cmd_sub = self.create_subscription(TwistStamped, CMD_VEL, self._on_cmd, STEP_QOS)
 
