@@ -35,3 +35,23 @@ def ros_domain_id() -> int:
 @pytest.fixture
 def case_study_path() -> Path:
     return ROOT / "config" / "case_study.yaml"
+
+
+@pytest.fixture(scope="session")
+def oracle_world():
+    """ci_small with every observed tile given the true linearisation (an oracle identification):
+    ``(scenario, abstraction, policy from the start)``, for controller tests without a closed loop."""
+    from blind_planner.abstraction_builder import AbstractionBuilder
+    from blind_planner.config import Scenario
+    from blind_planner.dynamics import true_affine_linearisation
+    from blind_planner.planner_core import PlannerCore
+
+    s = Scenario.load("config/ci_small.yaml", ["risk.n_samples=500"])
+    b = AbstractionBuilder(s)
+    dyn = s.dynamics()
+    for tid in b.partition.tile_ids():
+        if not b.partition.is_blind(tid):
+            b.add_identified(tid, true_affine_linearisation(dyn, b.partition.box(tid).center))
+    a = b.build(0)
+    policy = PlannerCore(s).step(0, s.start, a, True).policy
+    return s, a, policy

@@ -1,39 +1,23 @@
 """ControllerCore modes on an oracle abstraction (true linearisations stand in for identification)."""
 
 import numpy as np
-import pytest
 
-from blind_planner.abstraction_builder import AbstractionBuilder
 from blind_planner.config import Scenario
 from blind_planner.controller_core import ControllerCore, Mode
-from blind_planner.dynamics import true_affine_linearisation
 from blind_planner.geometry import interpolate_vertex_values
 from blind_planner.planner_core import PlannerCore
 
 DT_NS = 50_000_000
 
 
-@pytest.fixture(scope="module")
-def world():
-    s = Scenario.load("config/ci_small.yaml", ["risk.n_samples=500"])
-    b = AbstractionBuilder(s)
-    dyn = s.dynamics()
-    for tid in b.partition.tile_ids():
-        if not b.partition.is_blind(tid):
-            b.add_identified(tid, true_affine_linearisation(dyn, b.partition.box(tid).center))
-    a = b.build(0)
-    policy = PlannerCore(s).step(0, s.start, a, True).policy
-    return s, a, policy
-
-
-def test_identify_plays_the_excitation(world):
-    s, a, p = world
+def test_identify_plays_the_excitation(oracle_world):
+    s, a, p = oracle_world
     out = ControllerCore(s).step(0, s.start, a, p, np.array([1.0, -2.0]))
     assert out.mode is Mode.IDENTIFY and np.array_equal(out.u, [1.0, -2.0])
 
 
-def test_reach_interpolates_the_certified_vertex_controls(world):
-    s, a, p = world
+def test_reach_interpolates_the_certified_vertex_controls(oracle_world):
+    s, a, p = oracle_world
     x = np.array(s.start)
     tile = a.locate(x)
     facet, succ = p.actions[tile]
@@ -46,8 +30,8 @@ def test_reach_interpolates_the_certified_vertex_controls(world):
     assert normal @ a.tiles[tile].model.velocity(x, out.u) > 0
 
 
-def test_final_approach_then_done(world):
-    s, a, p = world
+def test_final_approach_then_done(oracle_world):
+    s, a, p = oracle_world
     core = ControllerCore(s)
     near = np.array(s.target) + np.array([0.3, 0.1])
     out = core.step(0, near, a, p, None)
@@ -70,8 +54,8 @@ def _go_blind(core, a, p):
     return core.step(DT_NS, None, a, p, None)
 
 
-def test_blind_open_loop_schedule_and_events(world):
-    s, a, p = world
+def test_blind_open_loop_schedule_and_events(oracle_world):
+    s, a, p = oracle_world
     core = ControllerCore(s)
     blind = _go_blind(core, a, p)
     assert blind.mode is Mode.BLIND_OPEN_LOOP and blind.tile_blind
@@ -87,13 +71,13 @@ def test_blind_open_loop_schedule_and_events(world):
     assert any(e["event"] == "sight_regained" for e in back.events)
 
 
-def test_sight_regained_in_a_split_expected_tile_is_intended(world):
+def test_sight_regained_in_a_split_expected_tile_is_intended(oracle_world):
     """The exit tile may be refined on the very step sight returns: inside its old box is intended."""
     import dataclasses
 
     from blind_planner.geometry import Box
 
-    s, a, p = world
+    s, a, p = oracle_world
     core = ControllerCore(s)
     _go_blind(core, a, p)
     expected = core.expected_exit_tile
@@ -112,8 +96,8 @@ def test_sight_regained_in_a_split_expected_tile_is_intended(world):
     assert not any(e["event"] == "unintended_transition" for e in back.events)
 
 
-def test_watchdog_fires_when_blind_too_long(world):
-    s, a, p = world
+def test_watchdog_fires_when_blind_too_long(oracle_world):
+    s, a, p = oracle_world
     core = ControllerCore(Scenario.from_dict(s.data, ["control.blind_watchdog_s=0.2"]))
     core.step(0, np.array(s.start), a, p, None)
     events = []
@@ -122,8 +106,8 @@ def test_watchdog_fires_when_blind_too_long(world):
     assert any(e["event"] == "blind_too_long" for e in events)
 
 
-def test_seen_inside_a_blind_tile_uses_the_nominal_reach_law(world):
-    s, a, p = world
+def test_seen_inside_a_blind_tile_uses_the_nominal_reach_law(oracle_world):
+    s, a, p = oracle_world
     blind_tile = next(t for t in p.route if a.tiles[t].blind)
     info = a.tiles[blind_tile]
     x = info.box.center
@@ -133,10 +117,10 @@ def test_seen_inside_a_blind_tile_uses_the_nominal_reach_law(world):
     assert np.allclose(out.u, interpolate_vertex_values(info.box, action.vertex_inputs, x))
 
 
-def test_first_blind_tile_falls_back_to_the_policy_successor(world):
+def test_first_blind_tile_falls_back_to_the_policy_successor(oracle_world):
     from blind_planner.open_loop_plan import first_blind_tile
 
-    s, a, p = world
+    s, a, p = oracle_world
     first = next(i for i, t in enumerate(p.route) if a.tiles[t].blind)
     last_obs = p.route[first - 1]
     inside_observed = a.tiles[last_obs].box.center          # a prediction that is still in sight
@@ -144,8 +128,8 @@ def test_first_blind_tile_falls_back_to_the_policy_successor(world):
     assert first_blind_tile(a.tiles[p.route[first]].box.center, a, p) == p.route[first]
 
 
-def test_final_approach_follows_the_policys_goal(world):
-    s, a, p = world
+def test_final_approach_follows_the_policys_goal(oracle_world):
+    s, a, p = oracle_world
     core_p = PlannerCore(s)
     assert core_p.set_goal([-3.0, -2.5]) is None
     policy = core_p.step(0, s.start, a, True).policy

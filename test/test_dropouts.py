@@ -6,7 +6,6 @@ loop with random gate drops.
 """
 
 import numpy as np
-import pytest
 import yaml
 
 from blind_planner.abstraction_builder import AbstractionBuilder
@@ -17,7 +16,6 @@ from blind_planner.dropout import DropoutTracker
 from blind_planner.dynamics import true_affine_linearisation
 from blind_planner.geometry import interpolate_vertex_values
 from blind_planner.identification_core import IdentificationCore
-from blind_planner.planner_core import PlannerCore
 from blind_planner.results import RunResult
 from blind_planner.sim_core import compile_velocity_field, kinematic_substeps, rk4_integrate
 
@@ -38,19 +36,6 @@ def _names(events) -> list[str]:
     return [e["event"] for e in events]
 
 
-@pytest.fixture(scope="module")
-def world():
-    s = Scenario.load("config/ci_small.yaml", ["risk.n_samples=500"])
-    b = AbstractionBuilder(s)
-    dyn = s.dynamics()
-    for tid in b.partition.tile_ids():
-        if not b.partition.is_blind(tid):
-            b.add_identified(tid, true_affine_linearisation(dyn, b.partition.box(tid).center))
-    a = b.build(0)
-    policy = PlannerCore(s).step(0, s.start, a, True).policy
-    return s, a, policy
-
-
 # -- configuration ---------------------------------------------------------------------------------
 def test_default_is_zero_and_reaches_the_nodes(tmp_path):
     s = Scenario.load("config/ci_small.yaml")
@@ -63,8 +48,8 @@ def test_default_is_zero_and_reaches_the_nodes(tmp_path):
 
 
 # -- the tracker -----------------------------------------------------------------------------------
-def test_tracker_rules(world):
-    s, a, p = world
+def test_tracker_rules(oracle_world):
+    s, a, p = oracle_world
     x = np.asarray(s.start)
     u = np.zeros(s.m)
     t = DropoutTracker(2, s.dt)
@@ -83,8 +68,8 @@ def test_tracker_rules(world):
 
 
 # -- controller ------------------------------------------------------------------------------------
-def test_limit_zero_a_single_drop_is_sight_loss(world):
-    s, a, p = world
+def test_limit_zero_a_single_drop_is_sight_loss(oracle_world):
+    s, a, p = oracle_world
     core = ControllerCore(s)                       # ci_small has no key: the default 0
     assert core.step(0, np.asarray(s.start), a, p, None).mode is Mode.REACH
     out = core.step(DT_NS, None, a, p, None)
@@ -92,8 +77,8 @@ def test_limit_zero_a_single_drop_is_sight_loss(world):
     assert out.mode in (Mode.BLIND_OPEN_LOOP, Mode.RECOVER)
 
 
-def test_single_drop_keeps_reach_and_dead_reckons(world):
-    s, a, p = world
+def test_single_drop_keeps_reach_and_dead_reckons(oracle_world):
+    s, a, p = oracle_world
     step = _truth(s)
     core = ControllerCore(_with(s, "control.max_dropout_steps=3"))
     x0 = np.asarray(s.start)
@@ -117,8 +102,8 @@ def test_single_drop_keeps_reach_and_dead_reckons(world):
     assert "sight_regained" not in _names(out2.events) and out2.mode is Mode.REACH
 
 
-def test_gap_longer_than_the_limit_becomes_sight_loss(world):
-    s, a, p = world
+def test_gap_longer_than_the_limit_becomes_sight_loss(oracle_world):
+    s, a, p = oracle_world
     step = _truth(s)
     core = ControllerCore(_with(s, "control.max_dropout_steps=3"))
     x = np.asarray(s.target) + np.array([0.3, 0.1])               # final approach: slow, stays in the tile
@@ -154,8 +139,8 @@ def _same_as_limit_zero(s, a, p, x, n_missing: int = 2):
     return cores[0], outs[0]
 
 
-def test_last_pose_in_a_blind_tile_is_sight_loss(world):
-    s, a, p = world
+def test_last_pose_in_a_blind_tile_is_sight_loss(oracle_world):
+    s, a, p = oracle_world
     blind_tile = next(t for t in p.route if a.tiles[t].blind)
     core, seq = _same_as_limit_zero(s, a, p, a.tiles[blind_tile].box.center)
     assert seq[0].tile_blind and core.dropouts.tile_blind and core.dropouts.lost
@@ -163,8 +148,8 @@ def test_last_pose_in_a_blind_tile_is_sight_loss(world):
     assert not any("dropout" in _names(o.events) for o in seq)
 
 
-def test_prediction_into_a_blind_tile_is_sight_loss(world):
-    s, a, p = world
+def test_prediction_into_a_blind_tile_is_sight_loss(oracle_world):
+    s, a, p = oracle_world
     first_blind = next(i for i, t in enumerate(p.route) if a.tiles[t].blind)
     last_obs = p.route[first_blind - 1]
     facet, _ = p.actions[last_obs]
