@@ -17,11 +17,13 @@ import numpy as np
 
 from .config import Scenario
 from .controller_core import ControllerCore, Mode
+from .controller_core import status_level as controller_status_level
 from .errors import ConfigError
 from .gate_core import GateCore
 from .identification_core import STATUS_EVENTS as IDENTIFICATION_STATUS_EVENTS
 from .identification_core import IdentificationCore
 from .planner_core import PlannerCore
+from .planner_core import status_level as planner_status_level
 from .recording import write_json_atomic
 from .results import RunResult
 from .run_tracker import RunTracker
@@ -45,8 +47,6 @@ class ClosedLoopResult:
     rows: list[StepRecord]
     events: list[dict]
     metrics: dict = field(default_factory=dict)
-
-
 
 
 def _status(node: str, stamp: int, event: dict, level: str = "ok", **extra) -> dict:
@@ -122,10 +122,9 @@ def run_closed_loop(scenario: Scenario, max_steps: int | None = None, progress=N
                 if e.get("event") in IDENTIFICATION_STATUS_EVENTS:
                     tracker.on_status(_status("identification", t_ns, e))
             for e in plan.events:
-                tracker.on_status(_status("ssp_planner", t_ns, e, "error" if e.get("event") == "no_policy" else "ok"))
+                tracker.on_status(_status("ssp_planner", t_ns, e, planner_status_level(e)))
             for e in out.events:
-                tracker.on_status(_status("controller", t_ns, e, "error" if e.get("event") == "blind_too_long"
-                                          else "ok", mode=out.mode.value))
+                tracker.on_status(_status("controller", t_ns, e, controller_status_level(e), mode=out.mode.value))
             rows.append(StepRecord(t_ns, x_true, out.u.copy(), decision.observed, out.tile, out.mode.value))
             if observer is not None:
                 observer(t_ns, x_true, decision.observed, abstraction, policy)

@@ -382,6 +382,11 @@ class Scenario:
         return int(round(1e9 / float(self.data["control"]["rate_hz"])))
 
     @property
+    def max_sim_time_ns(self) -> int:
+        """``sim.max_sim_time`` in integer nanoseconds (the run's sim-time horizon)."""
+        return int(round(float(self.data["sim"]["max_sim_time"]) * 1e9))
+
+    @property
     def dt(self) -> float:
         """Control period in seconds, ``period_ns * 1e-9``."""
         return self.period_ns * 1e-9

@@ -50,6 +50,12 @@ class Mode(enum.Enum):
     HOLD = "HOLD"
 
 
+
+def status_level(event: dict) -> str:
+    """Level of the status a controller event is published with (the node and the in-process loop)."""
+    return "error" if event.get("event") == "blind_too_long" else "ok"
+
+
 @dataclass
 class ControlOutput:
     u: np.ndarray
@@ -161,7 +167,7 @@ class ControllerCore:
         if model is not None:
             self.last_model = model
         blind = bool(info.blind) if info is not None else False
-        goal = self.target if policy is None or policy.goal is None else np.asarray(policy.goal, dtype=float)
+        goal = self._goal(policy)
         goal_tile = abstraction.locate(goal) if abstraction is not None else None
         if float(np.linalg.norm(x - goal)) <= self.tolerance:
             return ControlOutput(self._hold(model or self.last_model, x), Mode.DONE, tile, blind)
@@ -181,14 +187,23 @@ class ControllerCore:
             return ControlOutput(self._hold(self.last_model, x), Mode.HOLD, tile, blind)
         if tile == goal_tile:
             return ControlOutput(self._final_approach(model, x, goal), Mode.FINAL_APPROACH, tile, blind)
-        action = policy.actions.get(tile) if policy is not None else None
-        if action is not None:
-            facet, successor = action
-            for a in info.observed_actions:
-                if a.facet == facet and a.successor == successor and a.vertex_controls is not None:
-                    return ControlOutput(interpolate_vertex_values(info.box, a.vertex_controls, x), Mode.REACH,
-                                         tile, blind)
+        u = self._reach_input(info, policy, x)
+        if u is not None:
+            return ControlOutput(u, Mode.REACH, tile, blind)
         return ControlOutput(self._hold(model, x), Mode.HOLD, tile, blind)
+
+    def _goal(self, policy: Policy | None) -> np.ndarray:
+        """The goal in effect: the policy's (it carries run-time goals), else the scenario's target."""
+        return self.target if policy is None or policy.goal is None else np.asarray(policy.goal, dtype=float)
+
+    @staticmethod
+    def _reach_input(info, policy: Policy | None, x: np.ndarray) -> np.ndarray | None:
+        """The reach law of the policy's certified action in an observed tile at ``x``, if there is one."""
+        action = policy.actions.get(info.tile_id) if policy is not None else None
+        for a in (info.observed_actions if action is not None else []):
+            if (a.facet, a.successor) == action and a.vertex_controls is not None:
+                return interpolate_vertex_values(info.box, a.vertex_controls, x)
+        return None
 
     def _dropout_step(self, abstraction, policy, excitation_u, events) -> ControlOutput:
         """A dropout step: keep the mode and tile, apply the mode's law to the dead-reckoned state."""
@@ -202,14 +217,11 @@ class ControllerCore:
                 u = np.asarray(excitation_u, dtype=float)
         elif mode is Mode.REACH:
             info = abstraction.tiles.get(tile) if abstraction is not None else None
-            action = policy.actions.get(tile) if policy is not None else None
-            for a in (info.observed_actions if info is not None and action is not None else []):
-                if (a.facet, a.successor) == action and a.vertex_controls is not None:
-                    u = interpolate_vertex_values(info.box, a.vertex_controls, x)
-                    break
+            reach = self._reach_input(info, policy, x) if info is not None else None
+            if reach is not None:
+                u = reach
         elif mode is Mode.FINAL_APPROACH and model is not None:
-            goal = self.target if policy is None or policy.goal is None else np.asarray(policy.goal, dtype=float)
-            u = self._final_approach(model, x, goal)
+            u = self._final_approach(model, x, self._goal(policy))
         elif mode in (Mode.DONE, Mode.HOLD):
             u = self._hold(model or self.last_model, x)
         return ControlOutput(np.asarray(u, dtype=float), mode, tile, False)

@@ -59,20 +59,41 @@ class ScheduledGoal:
 class GoalSchedule:
     """Pending goals of one node, released at their step (see the module docstring).
 
-    ``horizon_ns``: stamps beyond it are not sim time (``sim.max_sim_time``).
+    The node calls :meth:`due` once per step it processes (that is how the schedule knows which
+    steps are done) and :meth:`request` for every goal that arrives. ``horizon_ns``: stamps beyond
+    it are not sim time (``sim.max_sim_time``).
     """
 
-    def __init__(self, horizon_ns: int | None = None) -> None:
+    def __init__(self, period_ns: int, workspace: Box, blind_regions: Sequence[Box] = (),
+                 horizon_ns: int | None = None) -> None:
+        self.period_ns = int(period_ns)
+        self.workspace = workspace
+        self.blind_regions = list(blind_regions)
         self.horizon_ns = horizon_ns
+        self.processed_ns: int | None = None     # the last step processed (None: none yet)
         self._pending: list[tuple[int, int, ScheduledGoal]] = []
         self._arrivals = 0
 
-    def offer(self, goal, stamp_ns: int, next_step_ns: int, processed_ns: int | None = None) -> ScheduledGoal:
-        """Queue a (validated) goal stamped ``stamp_ns``.
+    @classmethod
+    def for_scenario(cls, scenario) -> GoalSchedule:
+        """The schedule of a node running ``scenario`` (a :class:`~blind_planner.config.Scenario`)."""
+        return cls(scenario.period_ns, scenario.workspace, scenario.blind_regions,
+                   horizon_ns=scenario.max_sim_time_ns)
 
-        ``next_step_ns``: the node's next step; ``processed_ns``: the last step it processed (None: none).
-        """
-        stamp_ns, next_step_ns = int(stamp_ns), int(next_step_ns)
+    @property
+    def next_step_ns(self) -> int:
+        return 0 if self.processed_ns is None else self.processed_ns + self.period_ns
+
+    def request(self, goal, stamp_ns: int = 0) -> tuple[str | None, ScheduledGoal | None]:
+        """Check and queue a goal from ``goal_pose``: (why it is rejected, None) or (None, when it holds)."""
+        reason = goal_problem(goal, self.workspace, self.blind_regions)
+        if reason is not None:
+            return reason, None
+        return None, self.offer(goal, stamp_ns)
+
+    def offer(self, goal, stamp_ns: int) -> ScheduledGoal:
+        """Queue a (validated) goal stamped ``stamp_ns``."""
+        stamp_ns, next_step_ns, processed_ns = int(stamp_ns), self.next_step_ns, self.processed_ns
         if stamp_ns < 0:
             raise ValueError(f"goal stamp must be >= 0 ns, got {stamp_ns}")
         wall_clock = self.horizon_ns is not None and stamp_ns > self.horizon_ns
@@ -88,7 +109,8 @@ class GoalSchedule:
         return item
 
     def due(self, step_ns: int) -> ScheduledGoal | None:
-        """The goal that holds from step ``step_ns`` on, if one became due; removes what it passes."""
+        """Step ``step_ns`` is being processed: the goal that holds from it on, if one became due."""
+        self.processed_ns = int(step_ns)
         due = [e for e in self._pending if e[0] <= step_ns]
         if not due:
             return None

@@ -41,7 +41,7 @@ from .abstraction import Abstraction
 from .abstraction_builder import AbstractionBuilder
 from .config import Scenario
 from .dropout import DropoutTracker
-from .goals import GoalSchedule, ScheduledGoal, goal_problem
+from .goals import GoalSchedule, ScheduledGoal
 from .identification import OnlineIdentifier
 
 #: Core events the identification node publishes as status (the rest stay in the in-process record).
@@ -75,19 +75,14 @@ class IdentificationCore:
         self.driving_tile: int | None = None
         self.driving_samples_at_fit = 0
         self.dropouts = DropoutTracker(int(scenario["control.max_dropout_steps"]), self.dt)
-        self.goals = GoalSchedule(horizon_ns=int(round(float(scenario["sim.max_sim_time"]) * 1e9)))
-        self.next_step_ns = 0
-        self.processed_ns: int | None = None      # the last step processed
+        self.goals = GoalSchedule.for_scenario(scenario)
         self.pending_goal: np.ndarray | None = None   # due while there was no pose: applied at the next one
         #: identifiers (with a prior) of tiles left before their fit was ready, resumed on re-entry
         self.paused: dict[int, OnlineIdentifier] = {}
 
     def request_goal(self, goal, stamp_ns: int = 0) -> tuple[str | None, ScheduledGoal | None]:
         """Queue a goal from ``goal_pose`` (same rule as the planner, :mod:`blind_planner.goals`)."""
-        reason = goal_problem(goal, self.s.workspace, self.s.blind_regions)
-        if reason is not None:
-            return reason, None
-        return None, self.goals.offer(goal, stamp_ns, self.next_step_ns, self.processed_ns)
+        return self.goals.request(goal, stamp_ns)
 
     def _apply_goal(self, goal: np.ndarray, x: np.ndarray, events: list) -> None:
         """Refine toward a new goal from the pose ``x`` (paper §III-B) and re-target the abstraction."""
@@ -126,7 +121,6 @@ class IdentificationCore:
         t = t_ns * 1e-9
         events: list[dict] = []
         rebuild = self.abstraction is None
-        self.next_step_ns, self.processed_ns = t_ns + self.s.period_ns, t_ns
         due = self.goals.due(t_ns)
         if due is not None:
             self.pending_goal = due.goal

@@ -21,6 +21,12 @@ from .goals import GoalSchedule, ScheduledGoal, goal_problem
 MAX_ROUTE = 512
 
 
+
+def status_level(event: dict) -> str:
+    """Level of the status a planner event is published with (the node and the in-process loop)."""
+    return "error" if event.get("event") == "no_policy" else "ok"
+
+
 @dataclass
 class PlanOutput:
     policy: Policy | None
@@ -53,9 +59,7 @@ class PlannerCore:
         self.failure_cost = float(scenario["risk.failure_cost"])
         self.goal = scenario.target
         self._goal_changed = False
-        self.goals = GoalSchedule(horizon_ns=int(round(float(scenario["sim.max_sim_time"]) * 1e9)))
-        self.next_step_ns = 0
-        self.processed_ns: int | None = None      # the last step processed
+        self.goals = GoalSchedule.for_scenario(scenario)
         self.workspace = scenario.workspace
         self.blind_regions = scenario.blind_regions
         self.policy: Policy | None = None
@@ -83,13 +87,9 @@ class PlannerCore:
 
         Returns (why it is rejected, None) or (None, when it takes effect).
         """
-        reason = goal_problem(goal, self.workspace, self.blind_regions)
-        if reason is not None:
-            return reason, None
-        return None, self.goals.offer(goal, stamp_ns, self.next_step_ns, self.processed_ns)
+        return self.goals.request(goal, stamp_ns)
 
     def step(self, t_ns: int, x, abstraction: Abstraction | None, new_abstraction: bool) -> PlanOutput:
-        self.next_step_ns, self.processed_ns = t_ns + self.s.period_ns, t_ns
         due = self.goals.due(t_ns)
         if due is not None:
             self.set_goal(due.goal)

@@ -110,9 +110,12 @@ class EventLog:
             self.count += 1
         return record
 
+    def _closed_order(self) -> list[str]:
+        return [line for _, line in sorted(self._lines)]
+
     def records(self) -> list[dict]:
         """The events so far, in the closed file's order."""
-        return [json.loads(line) for _, line in sorted(self._lines)]
+        return [json.loads(line) for line in self._closed_order()]
 
     def close(self) -> None:
         if not self._open:
@@ -124,7 +127,7 @@ class EventLog:
         self._fh = None
         if self.sort_on_close:
             tmp = self.path.with_name(self.path.name + ".tmp")
-            tmp.write_text("".join(line for _, line in sorted(self._lines)), encoding="utf-8")
+            tmp.write_text("".join(self._closed_order()), encoding="utf-8")
             os.replace(tmp, self.path)
 
 

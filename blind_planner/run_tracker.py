@@ -44,13 +44,12 @@ class RunTracker:
         if self.out_dir is not None:
             self.out_dir.mkdir(parents=True, exist_ok=True)
         self.n, self.m = scenario.n, scenario.m
-        self.target = scenario.target
         #: (first step stamp, goal) in stamp order: success and final error follow the planner's goals
         self._goals: list[tuple[int, np.ndarray]] = [(0, scenario.target)]
         self.tolerance = float(scenario["target_tolerance"])
         self.blind_boxes = scenario.blind_regions
         self.dt_ns = scenario.period_ns
-        self.max_ns = int(round(float(scenario["sim.max_sim_time"]) * 1e9))
+        self.max_ns = scenario.max_sim_time_ns
         self.events = EventLog(None if out_dir is None else self.out_dir / "events.jsonl")
         kw = {} if lag_steps is None else {"lag_steps": lag_steps}
         self.trajectory = TrajectoryWriter(None if out_dir is None else self.out_dir / "trajectory.csv",
@@ -208,12 +207,11 @@ class RunTracker:
                 goal = np.asarray(data.get("goal", []), dtype=float)
             except (TypeError, ValueError):
                 goal = np.zeros(0)
-            if goal.shape == self.target.shape and np.all(np.isfinite(goal)):
+            if goal.shape == self.scenario.target.shape and np.all(np.isfinite(goal)):
                 first = stamp or 0
                 changes = not np.array_equal(goal, self.target_at(first))
                 self._goals.append((first, goal))
                 self._goals.sort(key=lambda e: e[0])   # stable: of two goals for one step the later wins
-                self.target = self._goals[-1][1]
                 if changes:   # re-confirming the goal in effect (the target at start-up) is not an event
                     self.events.emit("goal_accepted", stamp, node=node, goal=goal.tolist())
         elif event == "goal_applied":

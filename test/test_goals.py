@@ -28,12 +28,13 @@ def test_goal_problem_accepts_a_goal_on_the_workspace_boundary():
 
 
 def test_schedule_releases_each_goal_at_its_step():
-    s = GoalSchedule(horizon_ns=100 * DT)
-    a = s.offer([1.0, 1.0], 5 * DT, next_step_ns=2 * DT, processed_ns=1 * DT)         # ahead of time
-    b = s.offer([2.0, 2.0], 0, next_step_ns=2 * DT, processed_ns=1 * DT)              # unstamped: next step
-    c = s.offer([3.0, 3.0], 1 * DT, next_step_ns=2 * DT, processed_ns=1 * DT)         # step 1 is done: late
-    d = s.offer([4.0, 4.0], 1 * DT + DT // 2, next_step_ns=2 * DT, processed_ns=1 * DT)   # between steps: on time
-    w = s.offer([5.0, 5.0], 10**18, next_step_ns=2 * DT, processed_ns=1 * DT)         # wall-clock stamp
+    s = GoalSchedule(DT, WORKSPACE, BLIND, horizon_ns=100 * DT)
+    assert s.due(0) is None and s.due(1 * DT) is None and s.next_step_ns == 2 * DT   # steps 0 and 1 processed
+    a = s.offer([1.0, 1.0], 5 * DT)                  # ahead of time
+    b = s.offer([2.0, 2.0], 0)                       # unstamped: next step
+    c = s.offer([3.0, 3.0], 1 * DT)                  # step 1 is done: late
+    d = s.offer([4.0, 4.0], 1 * DT + DT // 2)        # between steps: on time
+    w = s.offer([5.0, 5.0], 10**18)                  # wall-clock stamp
     assert (a.effective_ns, a.late, a.wall_clock) == (5 * DT, False, False)
     assert (b.effective_ns, b.late) == (2 * DT, False) and (c.effective_ns, c.late) == (2 * DT, True)
     assert (d.effective_ns, d.late) == (1 * DT + DT // 2, False)
@@ -42,10 +43,11 @@ def test_schedule_releases_each_goal_at_its_step():
     got = s.due(2 * DT)      # d, b, c, w all hold from step 2: the latest arrival among equal stamps wins
     assert got.goal.tolist() == [5.0, 5.0] and len(s) == 1
     assert s.due(4 * DT) is None and s.due(7 * DT).goal.tolist() == [1.0, 1.0] and len(s) == 0
-    first = GoalSchedule().offer([0.0, 0.0], 3, next_step_ns=0)   # nothing processed yet: never late
+    first = GoalSchedule(DT, WORKSPACE).offer([0.0, 0.0], 3)   # nothing processed yet: never late
     assert (first.effective_ns, first.late) == (3, False)
     with pytest.raises(ValueError, match=">= 0"):
-        s.offer([0.0, 0.0], -1, 0)
+        s.offer([0.0, 0.0], -1)
+    assert "blind region 0" in s.request([0.5, 0.0], 0)[0] and len(s) == 0   # checked before it is queued
 
 
 def test_planner_switches_goal_at_the_stamped_step():

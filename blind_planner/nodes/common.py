@@ -44,11 +44,12 @@ STEP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200, reliability=Re
 #: Latched documents (abstraction, policy, plan, markers): late joiners get the latest one.
 LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
-#: Status messages.
+#: Subscribing status (volatile: matches every publisher; ours publish with RECORD_QOS).
 STATUS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.VOLATILE)
-#: The run record's event streams (status, controller_state): kept for late joiners, so that a monitor
-#: whose subscription matches after the first steps (discovery under CPU load) still gets them.
+#: The run record's streams (status, controller_state, gate_tick, applied_cmd): kept for late
+#: joiners, so that a monitor whose subscription matches after the first steps (discovery under CPU
+#: load) still gets them.
 RECORD_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
 #: goal_pose keeps up to this many goals for late joiners: the scenario's target and its goal changes.

@@ -17,7 +17,7 @@ from std_msgs.msg import String
 from msg_adapters import encode_json, input_to_twist
 
 from ..abstraction import Policy
-from ..controller_core import ControllerCore
+from ..controller_core import ControllerCore, status_level
 from .common import (
     ABSTRACTION,
     CMD_VEL,
@@ -90,8 +90,7 @@ class Controller(StepNode, Node):
                 "kind": "controller_state", "node": NODE_NAME, "stamp_ns": stamp, "mode": out.mode.value,
                 "tile": out.tile, "tile_blind": bool(out.tile_blind)}))
             for e in out.events:
-                level = "error" if e["event"] == "blind_too_long" else "ok"
-                self.publish_status(level, stamp_ns=stamp, mode=out.mode.value, **e)
+                self.publish_status(status_level(e), stamp_ns=stamp, mode=out.mode.value, **e)
             self.next_stamp = stamp + self.dt_ns
             for buf in (self.ident_ticks, self.plan_ticks, self.poses):
                 buf.prune_before(self.next_stamp)

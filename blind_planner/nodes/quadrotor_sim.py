@@ -80,7 +80,7 @@ class QuadrotorSim(Node):
         self.params = p
         self.period_ns = int(round(1e9 / p["rate_hz"]))
         self.dt = self.period_ns * 1e-9
-        self.final_step = -(-int(round(float(s["sim.max_sim_time"]) * 1e9)) // self.period_ns)
+        self.final_step = -(-s.max_sim_time_ns // self.period_ns)
         self.timeout_ns = int(round(p["command_timeout_s"] * 1e9))
         self.core = SimCore(s.dynamics(), s.start, self.dt, altitude=float(s["sim.altitude"]),
                             tracking=p["tracking"], gui=p["gui"])

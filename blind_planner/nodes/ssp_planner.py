@@ -25,7 +25,7 @@ from msg_adapters import encode_json, pose_to_state, route_to_path
 from msg_adapters.markers import abstraction_markers
 
 from ..errors import MessageError
-from ..planner_core import PlannerCore
+from ..planner_core import PlannerCore, status_level
 from .common import (
     ABSTRACTION,
     GOAL_POSE,
@@ -118,7 +118,7 @@ class SspPlanner(StepNode, Node):
                 self.plan_pub.publish(route_to_path(self.core.route_points(abstraction, out.policy), stamp))
                 self.marker_pub.publish(abstraction_markers(abstraction, out.policy, stamp))
             for e in out.events:
-                self.publish_status("error" if e.get("event") == "no_policy" else "ok", stamp_ns=stamp, **e)
+                self.publish_status(status_level(e), stamp_ns=stamp, **e)
             version = self.core.policy.version if self.core.policy is not None else 0
             ptick = encode_json("blind_planner/tick", {"node": NODE_NAME, "stamp_ns": stamp,
                                                        "policy_version": version})
