@@ -11,9 +11,9 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from .config import Scenario
-from .errors import ConfigError
-from .recording import write_json_atomic
+from blind_planner.errors import ConfigError
+from blind_planner.run.recording import write_json_atomic
+from blind_planner.scenario.config import Scenario
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
@@ -25,8 +25,8 @@ def _add_scenario_args(p: argparse.ArgumentParser) -> None:
 
 
 def _add_run_args(p: argparse.ArgumentParser) -> None:
-    from .orchestrator import DEFAULT_STARTUP_TIMEOUT_S, DEFAULT_WALL_LIMIT_S
-    from .processes import LAUNCHERS
+    from blind_planner.run.orchestrator import DEFAULT_STARTUP_TIMEOUT_S, DEFAULT_WALL_LIMIT_S
+    from blind_planner.run.processes import LAUNCHERS
 
     p.add_argument("--out", required=True, metavar="DIR", help="run folder (created; files are overwritten)")
     p.add_argument("--no-progress", action="store_true", help="no progress line (it only shows on a terminal)")
@@ -45,7 +45,7 @@ def _add_run_args(p: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``blind-planner`` (all subcommands)."""
-    from . import topics_cli
+    from blind_planner.run import topics_cli
 
     parser = argparse.ArgumentParser(
         prog="blind-planner",
@@ -85,10 +85,10 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
 
 def _run_one(scenario: Scenario, out: Path, args: argparse.Namespace):
-    from . import orchestrator
+    from blind_planner.run import orchestrator
 
     if getattr(args, "in_process", False):
-        from .closed_loop import run_to_folder
+        from blind_planner.run.in_process import run_to_folder
         return run_to_folder(scenario, out)
 
     return orchestrator.run(scenario, out, record=args.record, progress=not args.no_progress,
@@ -97,7 +97,7 @@ def _run_one(scenario: Scenario, out: Path, args: argparse.Namespace):
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from .orchestrator import summary_line
+    from blind_planner.run.orchestrator import summary_line
 
     try:
         scenario = _load(args)
@@ -150,7 +150,7 @@ def compare_table(entries: Sequence[dict]) -> str:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from .results import RunResult
+    from blind_planner.run.results import RunResult
 
     out = Path(args.out)
     try:  # every scenario is validated before the first run starts
@@ -193,7 +193,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _cmd_topics(args: argparse.Namespace) -> int:
-    from . import topics_cli
+    from blind_planner.run import topics_cli
 
     return topics_cli.run(args)
 

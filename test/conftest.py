@@ -11,7 +11,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from blind_planner import ros_env  # noqa: E402
+from blind_planner.run import ros_env  # noqa: E402
 
 _LEASE = ros_env.domain_id_lease()
 _DOMAIN_ID = _LEASE.__enter__()
@@ -41,10 +41,10 @@ def case_study_path() -> Path:
 def oracle_world():
     """ci_small with every observed tile given the true linearisation (an oracle identification):
     ``(scenario, abstraction, policy from the start)``, for controller tests without a closed loop."""
-    from blind_planner.abstraction_builder import AbstractionBuilder
-    from blind_planner.config import Scenario
-    from blind_planner.dynamics import true_affine_linearisation
-    from blind_planner.planner_core import PlannerCore
+    from blind_planner.abstraction.builder import AbstractionBuilder
+    from blind_planner.cores.planner import PlannerCore
+    from blind_planner.models.true_dynamics import true_affine_linearisation
+    from blind_planner.scenario.config import Scenario
 
     s = Scenario.load("config/ci_small.yaml", ["risk.n_samples=500"])
     b = AbstractionBuilder(s)

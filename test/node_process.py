@@ -266,7 +266,8 @@ class ScriptedController:
                  answer: bool = True):
         from geometry_msgs.msg import PoseStamped, TwistStamped
 
-        from blind_planner.nodes.common import CMD_VEL, STEP_QOS
+        from blind_planner.nodes.common import STEP_QOS
+        from blind_planner.topics import CMD_VEL
 
         self.policy = policy
         self.n = n
@@ -296,7 +297,7 @@ def write_node_params(raw_scenario: dict, out_dir: str | Path, extra: dict | Non
     ``config.node_parameter_files``) and merge ``extra`` = ``{node: {param: value}}`` into them."""
     import yaml
 
-    from blind_planner.config import Scenario, node_parameter_files
+    from blind_planner.scenario.config import Scenario, node_parameter_files
 
     paths = node_parameter_files(Scenario.from_dict(raw_scenario), out_dir)
     for node, params in (extra or {}).items():

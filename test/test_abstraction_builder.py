@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from blind_planner.abstraction import CERTIFIED, FAILURE, Abstraction
-from blind_planner.abstraction_builder import AbstractionBuilder
-from blind_planner.config import Scenario
-from blind_planner.dynamics import true_affine_linearisation
+from blind_planner.abstraction.builder import AbstractionBuilder
+from blind_planner.abstraction.document import CERTIFIED, FAILURE, Abstraction
+from blind_planner.models.true_dynamics import true_affine_linearisation
+from blind_planner.scenario.config import Scenario
 
 # Blind box edges on even coordinates, so the coarse tile below it is split later (the stale-id case).
 OVERRIDES = ["risk.n_samples=300", "blind_regions=[[[0,2],[0,2]]]", "start=[-2.5,3.0]", "target=[-2.5,-3.0]"]

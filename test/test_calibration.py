@@ -2,9 +2,9 @@
 
 import numpy as np
 
-from blind_planner.abstraction import Abstraction, BlindAction, Policy, TileInfo
-from blind_planner.geometry import Box
-from blind_planner.models import AffineModel
+from blind_planner.abstraction.document import Abstraction, BlindAction, Policy, TileInfo
+from blind_planner.geometry.boxes import Box
+from blind_planner.models.affine import AffineModel
 from blind_planner.tools.calibration import BlindExitRecorder, table
 
 

@@ -10,9 +10,9 @@ import pytest
 import yaml
 
 from blind_planner import cli
-from blind_planner.orchestrator import RunOutcome
-from blind_planner.progress import ProgressLine, format_progress
-from blind_planner.results import RunResult
+from blind_planner.run.orchestrator import RunOutcome
+from blind_planner.run.progress import ProgressLine, format_progress
+from blind_planner.run.results import RunResult
 
 ROOT = Path(__file__).resolve().parents[1]
 

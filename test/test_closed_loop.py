@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from blind_planner.closed_loop import run_closed_loop
-from blind_planner.config import Scenario
-from blind_planner.results import RunResult
+from blind_planner.run.in_process import run_closed_loop
+from blind_planner.run.results import RunResult
+from blind_planner.scenario.config import Scenario
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +69,7 @@ def test_in_process_cli_run_writes_its_files_even_when_it_fails(tmp_path):
 
 
 def test_in_process_folder_keeps_rows_and_metrics_when_the_loop_raises(tmp_path, monkeypatch):
-    from blind_planner import closed_loop
+    from blind_planner.run import in_process as closed_loop
 
     calls = {"n": 0}
     original = closed_loop.ControllerCore.step
@@ -96,7 +96,7 @@ def test_algorithms_and_the_in_process_loop_do_not_import_rclpy():
     import subprocess
     import sys
 
-    code = ("import sys, blind_planner.closed_loop, blind_planner.run_tracker, blind_planner.tools.ssp_benchmark; "
+    code = ("import sys, blind_planner.run.in_process, blind_planner.run.tracker, blind_planner.tools.ssp_benchmark; "
             "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('rclpy', 'rosidl_runtime_py')); "
             "print(bad); sys.exit(1 if bad else 0)")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)

@@ -7,8 +7,8 @@ import sys
 import pytest
 import yaml
 
-from blind_planner.config import Scenario, ScenarioError, apply_overrides, node_parameter_files, validate
 from blind_planner.errors import ConfigError
+from blind_planner.scenario.config import Scenario, ScenarioError, apply_overrides, node_parameter_files, validate
 
 ROOT_SCENARIO = yaml.safe_load(open("config/case_study.yaml"))
 
@@ -144,7 +144,7 @@ def test_eval_is_never_used_for_expressions():
     marker = "/tmp/blind_planner_eval_marker"
     code = f"open('{marker}', 'w')"
     r = subprocess.run([sys.executable, "-c", (
-        "from blind_planner.dynamics import parse_expression\n"
+        "from blind_planner.models.true_dynamics import parse_expression\n"
         "from blind_planner.errors import ConfigError\n"
         f"try:\n    parse_expression({code!r}, 2, 'dynamics.f[0]')\n"
         "except ConfigError as e:\n    print('rejected')\n")],

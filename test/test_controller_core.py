@@ -2,10 +2,10 @@
 
 import numpy as np
 
-from blind_planner.config import Scenario
-from blind_planner.controller_core import ControllerCore, Mode
-from blind_planner.geometry import interpolate_vertex_values
-from blind_planner.planner_core import PlannerCore
+from blind_planner.cores.controller import ControllerCore, Mode
+from blind_planner.cores.planner import PlannerCore
+from blind_planner.geometry.boxes import interpolate_vertex_values
+from blind_planner.scenario.config import Scenario
 
 DT_NS = 50_000_000
 
@@ -75,7 +75,7 @@ def test_sight_regained_in_a_split_expected_tile_is_intended(oracle_world):
     """The exit tile may be refined on the very step sight returns: inside its old box is intended."""
     import dataclasses
 
-    from blind_planner.geometry import Box
+    from blind_planner.geometry.boxes import Box
 
     s, a, p = oracle_world
     core = ControllerCore(s)
@@ -118,7 +118,7 @@ def test_seen_inside_a_blind_tile_uses_the_nominal_reach_law(oracle_world):
 
 
 def test_first_blind_tile_falls_back_to_the_policy_successor(oracle_world):
-    from blind_planner.open_loop_plan import first_blind_tile
+    from blind_planner.cores.blind_route import first_blind_tile
 
     s, a, p = oracle_world
     first = next(i for i, t in enumerate(p.route) if a.tiles[t].blind)

@@ -2,8 +2,8 @@
 
 import numpy as np
 
-from blind_planner.closed_loop import ClosedLoopResult, StepRecord
-from blind_planner.results import RunResult
+from blind_planner.run.in_process import ClosedLoopResult, StepRecord
+from blind_planner.run.results import RunResult
 from blind_planner.tools import dropout_report
 
 

@@ -8,16 +8,16 @@ loop with random gate drops.
 import numpy as np
 import yaml
 
-from blind_planner.abstraction_builder import AbstractionBuilder
-from blind_planner.closed_loop import run_closed_loop
-from blind_planner.config import Scenario, node_parameter_files
-from blind_planner.controller_core import ControllerCore, Mode
-from blind_planner.dropout import DropoutTracker
-from blind_planner.dynamics import true_affine_linearisation
-from blind_planner.geometry import interpolate_vertex_values
-from blind_planner.identification_core import IdentificationCore
-from blind_planner.results import RunResult
-from blind_planner.sim_core import compile_velocity_field, kinematic_substeps, rk4_integrate
+from blind_planner.abstraction.builder import AbstractionBuilder
+from blind_planner.cores.controller import ControllerCore, Mode
+from blind_planner.cores.dead_reckoning import DropoutTracker
+from blind_planner.cores.identification import IdentificationCore
+from blind_planner.cores.sim import compile_velocity_field, kinematic_substeps, rk4_integrate
+from blind_planner.geometry.boxes import interpolate_vertex_values
+from blind_planner.models.true_dynamics import true_affine_linearisation
+from blind_planner.run.in_process import run_closed_loop
+from blind_planner.run.results import RunResult
+from blind_planner.scenario.config import Scenario, node_parameter_files
 
 DT_NS = 50_000_000
 

@@ -5,7 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from blind_planner.edge_weights import (
+from blind_planner.errors import ShapeError
+from blind_planner.geometry.boxes import Box
+from blind_planner.models.affine import AffineModel
+from blind_planner.reach.edge_weights import (
     binary_entropy,
     certified_time_bound,
     exit_extent,
@@ -14,10 +17,7 @@ from blind_planner.edge_weights import (
     uncertain_edge_weight,
     uncertain_edge_weights,
 )
-from blind_planner.errors import ShapeError
-from blind_planner.geometry import Box
-from blind_planner.models import AffineModel
-from blind_planner.reachability import tile_facet_reachability
+from blind_planner.reach.facet import tile_facet_reachability
 
 
 def test_exit_extent_is_box_size_along_the_normal():

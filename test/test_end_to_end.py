@@ -17,9 +17,9 @@ import pytest
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
 
-from blind_planner.closed_loop import run_closed_loop, run_to_folder
-from blind_planner.config import Scenario
-from blind_planner.recording import read_events
+from blind_planner.run.in_process import run_closed_loop, run_to_folder
+from blind_planner.run.recording import read_events
+from blind_planner.scenario.config import Scenario
 
 SCENARIO = "config/ci_small.yaml"
 pytestmark = pytest.mark.ros

@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 from scipy.integrate import quad, solve_ivp
 
-from blind_planner.dynamics import ControlAffineDynamics, true_affine_linearisation
-from blind_planner.exit_probability import (
+from blind_planner.blind.exit_probability import (
     ExitProbabilities,
     _remainder_field,
     paper_exit_probabilities,
@@ -18,10 +17,11 @@ from blind_planner.exit_probability import (
     tile_rollout_probabilities,
     wilson_halfwidth,
 )
-from blind_planner.geometry import Box
-from blind_planner.models import AffineModel, ModelSet, predicted_model_set
-from blind_planner.nominal_model import select_nominal_model
-from blind_planner.open_loop import Leg, build_schedule
+from blind_planner.blind.nominal_model import select_nominal_model
+from blind_planner.blind.schedule import Leg, build_schedule
+from blind_planner.geometry.boxes import Box
+from blind_planner.models.affine import AffineModel, ModelSet, predicted_model_set
+from blind_planner.models.true_dynamics import ControlAffineDynamics, true_affine_linearisation
 
 U2 = Box([-5.0, -5.0], [5.0, 5.0])
 

@@ -8,8 +8,8 @@ from geometry_msgs.msg import PoseStamped
 from node_process import node_processes, ros_harness, write_node_params  # noqa: F401  (pytest fixtures)
 from std_msgs.msg import String
 
-from blind_planner.gate_core import GateCore
-from blind_planner.geometry import Box
+from blind_planner.cores.gate import GateCore
+from blind_planner.geometry.boxes import Box
 from blind_planner.nodes.common import STATUS_QOS, STEP_QOS
 from msg_adapters import decode_json, pose_to_state, stamp_to_ns, state_to_pose
 

@@ -6,7 +6,7 @@ import itertools
 import numpy as np
 import pytest
 
-from blind_planner.geometry import (
+from blind_planner.geometry.boxes import (
     Box,
     barycentric_weights,
     incidence,

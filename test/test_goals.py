@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
-from blind_planner.abstraction_builder import AbstractionBuilder
-from blind_planner.config import Scenario
-from blind_planner.geometry import Box
-from blind_planner.goals import GoalSchedule, goal_problem
-from blind_planner.planner_core import PlannerCore
-from blind_planner.run_tracker import RunTracker
+from blind_planner.abstraction.builder import AbstractionBuilder
+from blind_planner.cores.planner import PlannerCore
+from blind_planner.geometry.boxes import Box
+from blind_planner.run.tracker import RunTracker
+from blind_planner.scenario.config import Scenario
+from blind_planner.scenario.goals import GoalSchedule, goal_problem
 
 DT = 50_000_000
 WORKSPACE = Box.from_bounds([[-4.0, 4.0], [-4.0, 4.0]])
@@ -108,7 +108,7 @@ def test_tracker_records_no_event_for_a_goal_that_changes_nothing():
 
 
 def test_identification_refines_toward_the_goal_at_its_step():
-    from blind_planner.identification_core import IdentificationCore
+    from blind_planner.cores.identification import IdentificationCore
 
     scenario = Scenario.load("config/ci_small.yaml")
     core = IdentificationCore(scenario)
@@ -127,7 +127,7 @@ def test_identification_refines_toward_the_goal_at_its_step():
 
 
 def test_identification_waits_for_a_pose_to_apply_a_goal():
-    from blind_planner.identification_core import IdentificationCore
+    from blind_planner.cores.identification import IdentificationCore
 
     scenario = Scenario.load("config/ci_small.yaml")
     core = IdentificationCore(scenario)

@@ -1,12 +1,12 @@
-"""Tests of blind_planner.identification: hand cases, exact affine systems, and the true case-study dynamics."""
+"""Tests of blind_planner.models.identification: hand cases, exact affine systems, and the true case-study dynamics."""
 
 import numpy as np
 import pytest
 
-from blind_planner.dynamics import ControlAffineDynamics, true_affine_linearisation
 from blind_planner.errors import ShapeError
-from blind_planner.geometry import Box
-from blind_planner.identification import (
+from blind_planner.geometry.boxes import Box
+from blind_planner.models.affine import AffineModel
+from blind_planner.models.identification import (
     ExcitationPlan,
     OnlineIdentifier,
     drift_cancelling_input,
@@ -14,7 +14,7 @@ from blind_planner.identification import (
     finite_difference_samples,
     identify_affine,
 )
-from blind_planner.models import AffineModel
+from blind_planner.models.true_dynamics import ControlAffineDynamics, true_affine_linearisation
 
 DT = 0.05  # 20 Hz control
 U_BOX = Box([-5.0, -5.0], [5.0, 5.0])

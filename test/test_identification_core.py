@@ -2,9 +2,9 @@
 
 import numpy as np
 
-from blind_planner.config import Scenario
-from blind_planner.dynamics import true_affine_linearisation
-from blind_planner.identification_core import IdentificationCore
+from blind_planner.cores.identification import IdentificationCore
+from blind_planner.models.true_dynamics import true_affine_linearisation
+from blind_planner.scenario.config import Scenario
 
 DT = 50_000_000
 

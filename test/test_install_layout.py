@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 from ament_index_python.packages import get_package_prefix, get_package_share_directory
 
-from blind_planner.config import Scenario, node_parameter_files  # noqa: I001
+from blind_planner.scenario.config import Scenario, node_parameter_files  # noqa: I001
 
 EXECUTABLES = ["quadrotor_sim", "observation_gate", "identification", "ssp_planner", "controller", "blind-planner"]
 

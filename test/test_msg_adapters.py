@@ -98,8 +98,8 @@ def test_json_round_trip_and_rejections():
 def test_markers_show_every_tile_and_policy_arrow():
     from visualization_msgs.msg import Marker
 
-    from blind_planner.abstraction import Abstraction, Policy, TileInfo
-    from blind_planner.geometry import Box
+    from blind_planner.abstraction.document import Abstraction, Policy, TileInfo
+    from blind_planner.geometry.boxes import Box
     from msg_adapters.markers import abstraction_markers
 
     tiles = {0: TileInfo(0, Box([0, 0], [1, 1]), False), 1: TileInfo(1, Box([1, 0], [2, 1]), True)}

@@ -6,12 +6,8 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from blind_planner.dynamics import ControlAffineDynamics, true_affine_linearisation
-from blind_planner.errors import ShapeError
-from blind_planner.exit_probability import reach_membership, sample_model_set
-from blind_planner.geometry import Box, interpolate_vertex_values
-from blind_planner.models import AffineModel, ModelSet, predicted_model_set
-from blind_planner.nominal_model import (
+from blind_planner.blind.exit_probability import reach_membership, sample_model_set
+from blind_planner.blind.nominal_model import (
     NominalSolution,
     certified_slack,
     exit_time_bound,
@@ -20,6 +16,10 @@ from blind_planner.nominal_model import (
     select_nominal_model,
     worst_case_exit_time,
 )
+from blind_planner.errors import ShapeError
+from blind_planner.geometry.boxes import Box, interpolate_vertex_values
+from blind_planner.models.affine import AffineModel, ModelSet, predicted_model_set
+from blind_planner.models.true_dynamics import ControlAffineDynamics, true_affine_linearisation
 
 U2 = Box([-5.0, -5.0], [5.0, 5.0])
 METHODS = ("alternating", "slsqp")

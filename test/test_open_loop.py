@@ -7,12 +7,9 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 
-from blind_planner.dynamics import ControlAffineDynamics, true_affine_linearisation
-from blind_planner.exit_probability import rollout_exit_probabilities
-from blind_planner.geometry import Box
-from blind_planner.models import AffineModel, predicted_model_set
-from blind_planner.nominal_model import phase_one, select_nominal_model
-from blind_planner.open_loop import (
+from blind_planner.blind.exit_probability import rollout_exit_probabilities
+from blind_planner.blind.nominal_model import phase_one, select_nominal_model
+from blind_planner.blind.schedule import (
     Leg,
     OpenLoopSchedule,
     build_schedule,
@@ -21,6 +18,9 @@ from blind_planner.open_loop import (
     robust_legs,
     robust_vertex_inputs,
 )
+from blind_planner.geometry.boxes import Box
+from blind_planner.models.affine import AffineModel, predicted_model_set
+from blind_planner.models.true_dynamics import ControlAffineDynamics, true_affine_linearisation
 
 U2 = Box([-5.0, -5.0], [5.0, 5.0])
 DT = 0.05

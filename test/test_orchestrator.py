@@ -16,11 +16,11 @@ from pathlib import Path
 
 import pytest
 
-from blind_planner import orchestrator
-from blind_planner.config import NODE_NAMES, Scenario
 from blind_planner.errors import OrchestratorError
-from blind_planner.processes import NodeProcess, ProcessGroup, describe_exit, node_command, read_tail
-from blind_planner.recording import read_bag_counts, read_events
+from blind_planner.run import orchestrator
+from blind_planner.run.processes import NodeProcess, ProcessGroup, describe_exit, node_command, read_tail
+from blind_planner.run.recording import read_bag_counts, read_events
+from blind_planner.scenario.config import NODE_NAMES, Scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.ros
@@ -291,7 +291,8 @@ import numpy as np
 from geometry_msgs.msg import PoseStamped, TwistStamped
 from rclpy.node import Node
 from std_msgs.msg import String
-from blind_planner.config import Scenario
+from blind_planner.scenario.config import Scenario
+from blind_planner import topics
 from blind_planner.nodes import common as c
 from msg_adapters import encode_json, input_to_twist, pose_to_state
 
@@ -304,10 +305,10 @@ class StandIn(Node):
     def __init__(self):
         super().__init__("controller")
         self.goal, self.pending = None, None
-        self.cmd = self.create_publisher(TwistStamped, c.CMD_VEL, c.STEP_QOS)
-        self.state = self.create_publisher(String, c.CONTROLLER_STATE, c.STEP_QOS)
-        self.create_subscription(PoseStamped, c.GROUND_TRUTH_POSE, self.on_pose, c.STEP_QOS)
-        self.create_subscription(PoseStamped, c.GOAL_POSE, self.on_goal, c.LATCHED_QOS)
+        self.cmd = self.create_publisher(TwistStamped, topics.CMD_VEL, c.STEP_QOS)
+        self.state = self.create_publisher(String, topics.CONTROLLER_STATE, c.STEP_QOS)
+        self.create_subscription(PoseStamped, topics.GROUND_TRUTH_POSE, self.on_pose, c.STEP_QOS)
+        self.create_subscription(PoseStamped, topics.GOAL_POSE, self.on_goal, c.LATCHED_QOS)
 
     def on_goal(self, msg):
         self.goal = pose_to_state(msg, sc.n)[0]

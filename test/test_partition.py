@@ -1,4 +1,4 @@
-"""Tests of blind_planner.partition against brute-force geometry and hand-built cases."""
+"""Tests of blind_planner.geometry.partition against brute-force geometry and hand-built cases."""
 
 import itertools
 import json
@@ -10,8 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from blind_planner.errors import BlindPlannerError, ShapeError
-from blind_planner.geometry import Box
-from blind_planner.partition import Partition, entry_facet_index
+from blind_planner.geometry.boxes import Box
+from blind_planner.geometry.partition import Partition, entry_facet_index
 
 CASE_WS = Box([-8.0, -8.0], [8.0, 8.0])
 

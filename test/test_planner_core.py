@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from blind_planner.abstraction import Abstraction
-from blind_planner.abstraction_builder import AbstractionBuilder
-from blind_planner.config import Scenario
-from blind_planner.dynamics import true_affine_linearisation
-from blind_planner.planner_core import PlannerCore
+from blind_planner.abstraction.builder import AbstractionBuilder
+from blind_planner.abstraction.document import Abstraction
+from blind_planner.cores.planner import PlannerCore
+from blind_planner.models.true_dynamics import true_affine_linearisation
+from blind_planner.scenario.config import Scenario
 
 
 @pytest.fixture(scope="module")
@@ -64,7 +64,7 @@ def test_replans_only_on_triggers(setup):
 def test_policy_json_round_trip(setup):
     s, a = setup
     p = PlannerCore(s).step(0, s.start, a, True).policy
-    from blind_planner.abstraction import Policy
+    from blind_planner.abstraction.document import Policy
     assert Policy.from_dict(p.to_dict()).to_dict() == p.to_dict()
     assert Abstraction.from_dict(a.to_dict()).to_dict() == a.to_dict()
 

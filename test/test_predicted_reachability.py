@@ -4,11 +4,12 @@ import cvxpy as cp
 import numpy as np
 import pytest
 
-from blind_planner.dynamics import ControlAffineDynamics
 from blind_planner.errors import ShapeError
-from blind_planner.geometry import Box, incidence, unit_normals
-from blind_planner.models import AffineModel, predicted_model_set
-from blind_planner.predicted_reachability import (
+from blind_planner.geometry.boxes import Box, incidence, unit_normals
+from blind_planner.models.affine import AffineModel, predicted_model_set
+from blind_planner.models.true_dynamics import ControlAffineDynamics
+from blind_planner.reach.facet import ModelBatch, facet_reachability, input_cells, robust_facet_reachability
+from blind_planner.reach.predicted import (
     CERTIFIED,
     EXCLUDED,
     UNCERTAIN,
@@ -18,7 +19,6 @@ from blind_planner.predicted_reachability import (
     predicted_model_sets,
     predicted_reachability,
 )
-from blind_planner.reachability import ModelBatch, facet_reachability, input_cells, robust_facet_reachability
 from blind_planner.tools.reachability_map import case_study_models, grid_tiles
 
 CASE_INPUT = Box(np.array([-5.0, -5.0]), np.array([5.0, 5.0]))

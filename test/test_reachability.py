@@ -7,11 +7,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.optimize import linprog
 
-from blind_planner.dynamics import ControlAffineDynamics
 from blind_planner.errors import ShapeError
-from blind_planner.geometry import Box, barycentric_weights, incidence, unit_normals
-from blind_planner.models import AffineModel
-from blind_planner.reachability import (
+from blind_planner.geometry.boxes import Box, barycentric_weights, incidence, unit_normals
+from blind_planner.models.affine import AffineModel
+from blind_planner.models.true_dynamics import ControlAffineDynamics
+from blind_planner.reach.facet import (
     ModelBatch,
     batched_lp_max,
     facet_reachability,

@@ -9,7 +9,7 @@ from rclpy.serialization import serialize_message
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import String
 
-from blind_planner.recording import (
+from blind_planner.run.recording import (
     BagWriter,
     EventLog,
     TrajectoryWriter,

@@ -17,12 +17,13 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import String
 
-from blind_planner.config import Scenario
+from blind_planner import topics
 from blind_planner.nodes import common as c
-from blind_planner.recording import read_bag_counts, read_events, read_trajectory
-from blind_planner.results import RunResult
-from blind_planner.run_monitor import RunMonitor
-from blind_planner.run_tracker import RunTracker
+from blind_planner.run.monitor import RunMonitor
+from blind_planner.run.recording import read_bag_counts, read_events, read_trajectory
+from blind_planner.run.results import RunResult
+from blind_planner.run.tracker import RunTracker
+from blind_planner.scenario.config import Scenario
 from msg_adapters import encode_json, input_to_twist, state_to_pose
 from msg_adapters.stamps import ns_to_stamp
 
@@ -186,12 +187,12 @@ def test_monitor_node_records_synthetic_run(scenario, tmp_path, ros_context):
     executor.add_node(feeder)
     try:
         pubs = {t: feeder.create_publisher(cls, t, qos) for t, cls, qos in [
-            (c.CLOCK, Clock, c.STEP_QOS), (c.GROUND_TRUTH_POSE, type(state_to_pose([0, 0], 0)), c.STEP_QOS),
-            (c.APPLIED_CMD, type(input_to_twist([0, 0], 0)), c.STEP_QOS), (c.GATE_TICK, String, c.STEP_QOS),
-            (c.CONTROLLER_STATE, String, c.STEP_QOS), (c.STATUS, String, c.STATUS_QOS)]}
+            (topics.CLOCK, Clock, c.STEP_QOS), (topics.GROUND_TRUTH_POSE, type(state_to_pose([0, 0], 0)), c.STEP_QOS),
+            (topics.APPLIED_CMD, type(input_to_twist([0, 0], 0)), c.STEP_QOS), (topics.GATE_TICK, String, c.STEP_QOS),
+            (topics.CONTROLLER_STATE, String, c.STEP_QOS), (topics.STATUS, String, c.STATUS_QOS)]}
         resolved = {t: monitor.resolve_topic_name(t) for t in pubs}
         goal = []
-        feeder.create_subscription(type(state_to_pose([0, 0], 0)), c.GOAL_POSE, goal.append, c.LATCHED_QOS)
+        feeder.create_subscription(type(state_to_pose([0, 0], 0)), topics.GOAL_POSE, goal.append, c.LATCHED_QOS)
         assert _spin_until(executor, lambda: not monitor.unmatched_topics()
                            and all(p.get_subscription_count() > 0 for p in pubs.values()), 10.0)
         monitor.publish_goal()
@@ -203,21 +204,21 @@ def test_monitor_node_records_synthetic_run(scenario, tmp_path, ros_context):
 
         for k, (x, observed, (tile, mode, blind), u) in enumerate(STEPS):
             s = k * DT
-            send(c.CLOCK, Clock(clock=ns_to_stamp(s)))
-            send(c.GROUND_TRUTH_POSE, state_to_pose(x, s, altitude=1.0))
+            send(topics.CLOCK, Clock(clock=ns_to_stamp(s)))
+            send(topics.GROUND_TRUTH_POSE, state_to_pose(x, s, altitude=1.0))
             if k == 1:
-                send(c.GROUND_TRUTH_POSE, state_to_pose(x, s, altitude=1.0))  # the sim's resend
-            send(c.GATE_TICK, encode_json("blind_planner/tick", {"node": "observation_gate", "stamp_ns": s,
+                send(topics.GROUND_TRUTH_POSE, state_to_pose(x, s, altitude=1.0))  # the sim's resend
+            send(topics.GATE_TICK, encode_json("blind_planner/tick", {"node": "observation_gate", "stamp_ns": s,
                                                                  "observed": observed, "dropped": False}))
-            send(c.CONTROLLER_STATE, encode_json("blind_planner/status", {
+            send(topics.CONTROLLER_STATE, encode_json("blind_planner/status", {
                 "node": "controller", "kind": "controller_state", "stamp_ns": s, "mode": mode, "tile": tile,
                 "tile_blind": blind}))
-            send(c.APPLIED_CMD, input_to_twist(u, s))
+            send(topics.APPLIED_CMD, input_to_twist(u, s))
             if k == 3:
                 for st in STATUSES:
-                    send(c.STATUS, encode_json("blind_planner/status", st))
+                    send(topics.STATUS, encode_json("blind_planner/status", st))
             if k == 2:
-                send(c.GATE_TICK, String(data="not json"))  # rejected, logged, not fatal
+                send(topics.GATE_TICK, String(data="not json"))  # rejected, logged, not fatal
             executor.spin_once(timeout_sec=0.01)
         assert _spin_until(executor, lambda: tracker.ended and tracker.rows_ready()
                            and all(monitor.received[resolved[t]] == n for t, n in sent.items()),
@@ -251,8 +252,8 @@ def test_monitor_matching_late_still_gets_the_record_streams_once(scenario, tmp_
     executor.add_node(feeder)
     monitor = None
     try:
-        state_pub = feeder.create_publisher(String, c.CONTROLLER_STATE, c.RECORD_QOS)
-        status_pub = feeder.create_publisher(String, c.STATUS, c.RECORD_QOS)
+        state_pub = feeder.create_publisher(String, topics.CONTROLLER_STATE, c.RECORD_QOS)
+        status_pub = feeder.create_publisher(String, topics.STATUS, c.RECORD_QOS)
 
         def state(k):
             return encode_json("blind_planner/status", {"node": "controller", "kind": "controller_state",
@@ -264,14 +265,14 @@ def test_monitor_matching_late_still_gets_the_record_streams_once(scenario, tmp_
         tracker = RunTracker(scenario, tmp_path)
         monitor = RunMonitor(scenario, tracker, tmp_path / "bag", context=ros_context)
         executor.add_node(monitor)
-        topic = monitor.resolve_topic_name(c.CONTROLLER_STATE)
+        topic = monitor.resolve_topic_name(topics.CONTROLLER_STATE)
         assert _spin_until(executor, lambda: monitor.received[topic] == 3, 10.0), monitor.received
         assert _spin_until(executor, lambda: state_pub.get_subscription_count() >= 2, 10.0)
         for k in range(3, 5):    # live: reaches both subscriptions
             state_pub.publish(state(k))
         assert _spin_until(executor, lambda: monitor.received[topic] == 5, 10.0), monitor.received
         executor.spin_once(timeout_sec=0.3)
-        assert monitor.received[topic] == 5 and monitor.received[monitor.resolve_topic_name(c.STATUS)] == 1
+        assert monitor.received[topic] == 5 and monitor.received[monitor.resolve_topic_name(topics.STATUS)] == 1
         assert tracker.tiles_visited == [f"t{k}" for k in range(5)] and tracker.replans == 1
         monitor.close()
         tracker.close()

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from blind_planner.abstraction_builder import AbstractionBuilder
+from blind_planner.abstraction.builder import AbstractionBuilder
 from blind_planner.tools.scenario_search import Candidate, _identify, screen
 
 

@@ -6,10 +6,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from blind_planner.dynamics import ControlAffineDynamics
-from blind_planner.errors import ConfigError, ShapeError
-from blind_planner.geometry import Box
-from blind_planner.sim_core import (
+from blind_planner.cores.sim import (
     ALTITUDE_OMEGA_RAD_S,
     VELOCITY_BANDWIDTH_RAD_S,
     CommandFilter,
@@ -19,6 +16,9 @@ from blind_planner.sim_core import (
     kinematic_substeps,
     rk4_integrate,
 )
+from blind_planner.errors import ConfigError, ShapeError
+from blind_planner.geometry.boxes import Box
+from blind_planner.models.true_dynamics import ControlAffineDynamics
 
 DT = 0.05
 #: A bounded flow (rotation at 0.2 rad/s plus the command): stays inside [-8, 8]^2 for 100 s.

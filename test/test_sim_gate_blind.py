@@ -11,8 +11,9 @@ from geometry_msgs.msg import PoseStamped, TwistStamped
 from node_process import node_processes, ros_harness, write_node_params  # noqa: F401  (pytest fixtures)
 from std_msgs.msg import String
 
-from blind_planner.geometry import Box
-from blind_planner.nodes.common import CMD_VEL, GATE_TICK, POSE, STATUS, STATUS_QOS, STEP_QOS
+from blind_planner.geometry.boxes import Box
+from blind_planner.nodes.common import STATUS_QOS, STEP_QOS
+from blind_planner.topics import CMD_VEL, GATE_TICK, POSE, STATUS
 from msg_adapters import decode_json, input_to_twist, pose_to_state, stamp_to_ns
 
 PERIOD_NS = 50_000_000

@@ -21,9 +21,10 @@ from rosgraph_msgs.msg import Clock
 from scipy.integrate import solve_ivp
 from std_msgs.msg import String
 
-from blind_planner.dynamics import ControlAffineDynamics
-from blind_planner.nodes.common import APPLIED_CMD, GROUND_TRUTH_ODOM, STATUS, STATUS_QOS
-from blind_planner.sim_core import VELOCITY_BANDWIDTH_RAD_S
+from blind_planner.cores.sim import VELOCITY_BANDWIDTH_RAD_S
+from blind_planner.models.true_dynamics import ControlAffineDynamics
+from blind_planner.nodes.common import STATUS_QOS
+from blind_planner.topics import APPLIED_CMD, GROUND_TRUTH_ODOM, STATUS
 from msg_adapters import decode_json, input_to_twist, pose_to_state, stamp_to_ns, twist_to_input
 
 SIM = "blind_planner.nodes.quadrotor_sim"

@@ -10,8 +10,8 @@ import time
 import numpy as np
 import pytest
 
-from blind_planner.mdp import MDP, Choice
-from blind_planner.ssp import METHODS, policy_evaluation, solve_ssp
+from blind_planner.planning.mdp import MDP, Choice
+from blind_planner.planning.ssp import METHODS, policy_evaluation, solve_ssp
 from blind_planner.tools.ssp_benchmark import grid_mdp, random_mdp, stormpy_solve
 
 pytest.importorskip("stormpy")

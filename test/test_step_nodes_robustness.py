@@ -7,8 +7,8 @@ from geometry_msgs.msg import PoseStamped, TwistStamped
 from node_process import node_processes, ros_harness  # noqa: F401  (pytest fixtures)
 from std_msgs.msg import String
 
-from blind_planner.config import Scenario, node_parameter_files
 from blind_planner.nodes.common import LATCHED_QOS, STEP_QOS
+from blind_planner.scenario.config import Scenario, node_parameter_files
 from msg_adapters import encode_json, input_to_twist, state_to_pose
 
 pytestmark = pytest.mark.ros

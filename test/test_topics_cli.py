@@ -13,7 +13,7 @@ from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from nav_msgs.msg import Odometry
 
 from blind_planner import cli
-from blind_planner.topics_cli import format_message, import_message, rate_stats
+from blind_planner.run.topics_cli import format_message, import_message, rate_stats
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.ros

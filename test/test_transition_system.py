@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from blind_planner.errors import InvalidModelError, ShapeError
-from blind_planner.ssp import policy_evaluation
-from blind_planner.transition_system import (
+from blind_planner.planning.ssp import policy_evaluation
+from blind_planner.planning.transition_system import (
     FAILURE,
     BlindAction,
     DeterministicAction,

@@ -1,4 +1,6 @@
-"""Shared plumbing for the five nodes: QoS profiles, topic names, scenario loading, ``main`` runner.
+"""Shared plumbing for the five nodes: QoS profiles, goal subscription, scenario loading, ``main`` runner.
+
+Topic names are in :mod:`blind_planner.topics`.
 
 Nodes stay thin: they decode messages with ``msg_adapters``, call the ROS-free algorithm modules,
 and encode the results.
@@ -17,26 +19,9 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
 
-from ..config import Scenario
-from ..errors import BlindPlannerError
-
-# Topic names (relative, so ``-r __ns:=/uav1`` pushes the whole system into a namespace).
-CLOCK = "/clock"
-GROUND_TRUTH_POSE = "ground_truth/pose"
-GROUND_TRUTH_ODOM = "ground_truth/odom"
-POSE = "pose"
-CMD_VEL = "cmd_vel"
-APPLIED_CMD = "blind_planner/applied_cmd"
-GOAL_POSE = "goal_pose"
-PLAN = "plan"
-ABSTRACTION = "blind_planner/abstraction"
-POLICY = "blind_planner/policy"
-MARKERS = "blind_planner/markers"
-STATUS = "blind_planner/status"
-GATE_TICK = "blind_planner/gate_tick"
-IDENTIFICATION_TICK = "blind_planner/identification_tick"
-PLANNER_TICK = "blind_planner/planner_tick"
-CONTROLLER_STATE = "blind_planner/controller_state"
+from blind_planner.errors import BlindPlannerError
+from blind_planner.scenario.config import Scenario
+from blind_planner.topics import GOAL_POSE
 
 #: Per-step data (poses, commands, lockstep ticks): reliable, deep enough that no step is lost.
 STEP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200, reliability=ReliabilityPolicy.RELIABLE,
@@ -95,7 +80,7 @@ def load_scenario_parameter(node: Node) -> Scenario:
     node.declare_parameter("scenario_file", "")
     path = node.get_parameter("scenario_file").get_parameter_value().string_value
     if not path:
-        from ..errors import ConfigError
+        from blind_planner.errors import ConfigError
         raise ConfigError("scenario_file", "parameter is required (path of a scenario YAML file)")
     return Scenario.load(path)
 

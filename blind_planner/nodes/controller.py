@@ -14,24 +14,12 @@ from geometry_msgs.msg import PoseStamped, TwistStamped
 from rclpy.node import Node
 from std_msgs.msg import String
 
+from blind_planner.abstraction.document import Policy
+from blind_planner.cores.controller import ControllerCore, status_level
+from blind_planner.nodes.common import LATCHED_QOS, RECORD_QOS, STEP_QOS, run_node
+from blind_planner.nodes.lockstep import StampBuffer, StepNode
+from blind_planner.topics import ABSTRACTION, CMD_VEL, CONTROLLER_STATE, IDENTIFICATION_TICK, PLANNER_TICK, POLICY, POSE
 from msg_adapters import encode_json, input_to_twist
-
-from ..abstraction import Policy
-from ..controller_core import ControllerCore, status_level
-from .common import (
-    ABSTRACTION,
-    CMD_VEL,
-    CONTROLLER_STATE,
-    IDENTIFICATION_TICK,
-    LATCHED_QOS,
-    PLANNER_TICK,
-    POLICY,
-    POSE,
-    RECORD_QOS,
-    STEP_QOS,
-    run_node,
-)
-from .lockstep import StampBuffer, StepNode
 
 NODE_NAME = "controller"
 

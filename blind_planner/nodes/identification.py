@@ -1,6 +1,6 @@
 """`identification` node: per-tile affine identification, reachability and blind-tile risk.
 
-Wraps :class:`blind_planner.identification_core.IdentificationCore`. Step k is processed once it
+Wraps :class:`blind_planner.cores.identification.IdentificationCore`. Step k is processed once it
 has gate tick k, pose k (when the tick says observed) and, in lockstep, ``cmd_vel`` k-1 (the
 command whose effect pose k shows). It then publishes the abstraction on
 ``blind_planner/abstraction`` (latched, versioned JSON, only when it changed) and its own tick
@@ -14,23 +14,12 @@ from geometry_msgs.msg import PoseStamped, TwistStamped
 from rclpy.node import Node
 from std_msgs.msg import String
 
+from blind_planner.cores.identification import STATUS_EVENTS, IdentificationCore
+from blind_planner.errors import MessageError
+from blind_planner.nodes.common import LATCHED_QOS, STEP_QOS, run_node, subscribe_goal
+from blind_planner.nodes.lockstep import StampBuffer, StepNode
+from blind_planner.topics import ABSTRACTION, CMD_VEL, GATE_TICK, GOAL_POSE, IDENTIFICATION_TICK, POSE
 from msg_adapters import encode_json, pose_to_state, twist_to_input
-
-from ..errors import MessageError
-from ..identification_core import STATUS_EVENTS, IdentificationCore
-from .common import (
-    ABSTRACTION,
-    CMD_VEL,
-    GATE_TICK,
-    GOAL_POSE,
-    IDENTIFICATION_TICK,
-    LATCHED_QOS,
-    POSE,
-    STEP_QOS,
-    run_node,
-    subscribe_goal,
-)
-from .lockstep import StampBuffer, StepNode
 
 NODE_NAME = "identification"
 

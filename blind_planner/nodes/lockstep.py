@@ -72,7 +72,8 @@ class StepNode:
     def init_step_node(self) -> None:
         from std_msgs.msg import String
 
-        from .common import RECORD_QOS, STATUS, load_scenario_parameter
+        from blind_planner.nodes.common import RECORD_QOS, load_scenario_parameter
+        from blind_planner.topics import STATUS
 
         self.scenario = load_scenario_parameter(self)
         self.dt_ns = self.scenario.period_ns
@@ -85,9 +86,8 @@ class StepNode:
 
     def decode(self, msg, schema: str, topic: str) -> dict | None:
         """Decode a JSON document; log and drop it (None) when it is invalid."""
+        from blind_planner.errors import MessageError
         from msg_adapters import decode_json
-
-        from ..errors import MessageError
 
         try:
             return decode_json(msg, schema, topic)
@@ -135,10 +135,9 @@ class StepNode:
         store[version] = value
 
     def on_pose(self, msg) -> None:
+        from blind_planner.errors import MessageError
+        from blind_planner.topics import POSE
         from msg_adapters import pose_to_state
-
-        from ..errors import MessageError
-        from .common import POSE
 
         try:
             x, stamp = pose_to_state(msg, self.n, topic=POSE)
@@ -166,8 +165,8 @@ class StepNode:
         return True
 
     def on_abstraction(self, msg) -> None:
-        from ..abstraction import Abstraction
-        from .common import ABSTRACTION
+        from blind_planner.abstraction.document import Abstraction
+        from blind_planner.topics import ABSTRACTION
 
         if self.decode_versioned(msg, "blind_planner/abstraction", ABSTRACTION, Abstraction, self.abstractions):
             self._advance()

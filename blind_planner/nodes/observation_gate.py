@@ -1,7 +1,7 @@
 """`observation_gate` node: turns ``ground_truth/pose`` into the measured ``pose`` and a per-step tick.
 
 For every ground-truth pose (step k, stamp t_k): outside every blind box the pose is republished on
-``pose`` (unchanged, or with the optional seeded noise / drops of :mod:`blind_planner.gate_core`);
+``pose`` (unchanged, or with the optional seeded noise / drops of :mod:`blind_planner.cores.gate`);
 inside any blind box (closed boxes: the boundary is blind) nothing goes to ``pose``. Then, in every
 case, a tick goes to ``blind_planner/gate_tick``::
 
@@ -26,20 +26,11 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from std_msgs.msg import String
 
+from blind_planner.cores.gate import GateCore
+from blind_planner.errors import ConfigError, MessageError
+from blind_planner.nodes.common import RECORD_QOS, STEP_QOS, load_scenario_parameter, run_node
+from blind_planner.topics import GATE_TICK, GROUND_TRUTH_POSE, POSE, STATUS
 from msg_adapters import encode_json, pose_to_state
-
-from ..errors import ConfigError, MessageError
-from ..gate_core import GateCore
-from .common import (
-    GATE_TICK,
-    GROUND_TRUTH_POSE,
-    POSE,
-    RECORD_QOS,
-    STATUS,
-    STEP_QOS,
-    load_scenario_parameter,
-    run_node,
-)
 
 NODE_NAME = "observation_gate"
 TICK_SCHEMA = "blind_planner/tick"

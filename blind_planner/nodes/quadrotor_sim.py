@@ -36,22 +36,11 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock as ClockMsg
 from std_msgs.msg import String
 
+from blind_planner.cores.sim import TRACKING_MODES, CommandFilter, SimCore, WorkspaceMonitor
+from blind_planner.errors import ConfigError, MessageError
+from blind_planner.nodes.common import RECORD_QOS, STEP_QOS, load_scenario_parameter, run_node
+from blind_planner.topics import APPLIED_CMD, CLOCK, CMD_VEL, GROUND_TRUTH_ODOM, GROUND_TRUTH_POSE, STATUS
 from msg_adapters import encode_json, input_to_twist, ns_to_stamp, stamp_to_ns, state_to_pose, twist_to_input
-
-from ..errors import ConfigError, MessageError
-from ..sim_core import TRACKING_MODES, CommandFilter, SimCore, WorkspaceMonitor
-from .common import (
-    APPLIED_CMD,
-    CLOCK,
-    CMD_VEL,
-    GROUND_TRUTH_ODOM,
-    GROUND_TRUTH_POSE,
-    RECORD_QOS,
-    STATUS,
-    STEP_QOS,
-    load_scenario_parameter,
-    run_node,
-)
 
 NODE_NAME = "quadrotor_sim"
 #: Minimum wall seconds between two throttled warnings of the same kind.

@@ -1,6 +1,6 @@
 """`ssp_planner` node: the stochastic transition system and its SSP policy (paper §IV-B/C).
 
-Wraps :class:`blind_planner.planner_core.PlannerCore`. Step k runs once it has identification tick
+Wraps :class:`blind_planner.cores.planner.PlannerCore`. Step k runs once it has identification tick
 k, pose k when observed, and the abstraction version that tick names. It replans on each tile entry
 with a pose and on each new abstraction, then publishes the policy
 (``blind_planner/policy``, latched JSON), the nominal route (``plan``, nav_msgs/Path through tile
@@ -8,7 +8,8 @@ centres and facet midpoints), tile markers, and its tick ``blind_planner/planner
 ``{stamp_ns, policy_version}``. A goal on ``goal_pose`` is checked (outside the workspace or in a
 blind region: rejected with a logged reason and a status ``event: goal_rejected``, not planned);
 an accepted goal (status ``goal_accepted`` with the stamp it holds from) is planned for from the
-step its header stamp names (stamp 0 or wall-clock: the next step; see :mod:`blind_planner.goals`), and the policy
+step its header stamp names (stamp 0 or wall-clock: the next step; see
+:mod:`blind_planner.scenario.goals`), and the policy
 carries it to the controller. A stamped goal sent ahead of its time keeps a lockstep run
 deterministic.
 """
@@ -21,26 +22,13 @@ from rclpy.node import Node
 from std_msgs.msg import String
 from visualization_msgs.msg import MarkerArray
 
+from blind_planner.cores.planner import PlannerCore, status_level
+from blind_planner.errors import MessageError
+from blind_planner.nodes.common import LATCHED_QOS, STEP_QOS, run_node, subscribe_goal
+from blind_planner.nodes.lockstep import StampBuffer, StepNode
+from blind_planner.topics import ABSTRACTION, GOAL_POSE, IDENTIFICATION_TICK, MARKERS, PLAN, PLANNER_TICK, POLICY, POSE
 from msg_adapters import encode_json, pose_to_state, route_to_path
 from msg_adapters.markers import abstraction_markers
-
-from ..errors import MessageError
-from ..planner_core import PlannerCore, status_level
-from .common import (
-    ABSTRACTION,
-    GOAL_POSE,
-    IDENTIFICATION_TICK,
-    LATCHED_QOS,
-    MARKERS,
-    PLAN,
-    PLANNER_TICK,
-    POLICY,
-    POSE,
-    STEP_QOS,
-    run_node,
-    subscribe_goal,
-)
-from .lockstep import StampBuffer, StepNode
 
 NODE_NAME = "ssp_planner"
 

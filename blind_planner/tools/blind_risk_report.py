@@ -22,12 +22,16 @@ import time
 
 import numpy as np
 
-from ..dynamics import ControlAffineDynamics, true_affine_linearisation
-from ..exit_probability import default_entry_states, paper_exit_probabilities, rollout_exit_probabilities
-from ..geometry import Box
-from ..models import ModelSet, predicted_model_set
-from ..nominal_model import METHODS, select_nominal_model, worst_case_exit_time
-from ..open_loop import Leg, OpenLoopSchedule, build_schedule
+from blind_planner.blind.exit_probability import (
+    default_entry_states,
+    paper_exit_probabilities,
+    rollout_exit_probabilities,
+)
+from blind_planner.blind.nominal_model import METHODS, select_nominal_model, worst_case_exit_time
+from blind_planner.blind.schedule import Leg, OpenLoopSchedule, build_schedule
+from blind_planner.geometry.boxes import Box
+from blind_planner.models.affine import ModelSet, predicted_model_set
+from blind_planner.models.true_dynamics import ControlAffineDynamics, true_affine_linearisation
 
 BLIND = ((-2.0, 1.0), (-1.0, 3.0))
 INPUT_BOX = Box([-5.0, -5.0], [5.0, 5.0])

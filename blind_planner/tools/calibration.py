@@ -19,8 +19,8 @@ import sys
 
 import numpy as np
 
-from ..closed_loop import run_closed_loop
-from ..config import Scenario
+from blind_planner.run.in_process import run_closed_loop
+from blind_planner.scenario.config import Scenario
 
 #: Starts east of the case-study blind box, one per row it spans (x2 in [-2.5, 2.5]).
 DEFAULT_STARTS = [[6.0, 1.5], [6.0, 0.5], [6.0, 2.5], [6.0, -0.5], [5.5, 1.5], [6.5, 0.5]]

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import argparse
 
-from ..closed_loop import run_closed_loop
-from ..config import Scenario
+from blind_planner.run.in_process import run_closed_loop
+from blind_planner.scenario.config import Scenario
 
 
 def run_one(path: str, seed: int, limit: int, drop_probability: float) -> dict:

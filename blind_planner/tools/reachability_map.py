@@ -3,7 +3,7 @@
 ``python -m blind_planner.tools.reachability_map [--out DIR] [--figure]`` tiles the case-study
 workspace into 1 m boxes, takes the *true* linearisation at each tile centre (this is an analysis
 tool; the planner itself never sees the true dynamics), computes which facets are certified
-(paper eqs. reachOriginal1-4, :mod:`blind_planner.reachability`), the exit-time bounds (paper
+(paper eqs. reachOriginal1-4, :mod:`blind_planner.reach.facet`), the exit-time bounds (paper
 §III-C), and how often the true nonlinear closed loop under the certified piecewise-affine
 controller really satisfies the reach conditions. It also compares predicted reachability
 (paper §III-A) from the nearest identified tile against the intersection of all identified tiles.
@@ -19,10 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..dynamics import ControlAffineDynamics, true_affine_linearisation
-from ..edge_weights import certified_time_bound
-from ..geometry import Box, barycentric_weights
-from ..reachability import FacetReachability, ModelBatch, facet_reachability, tile_remainder
+from blind_planner.geometry.boxes import Box, barycentric_weights
+from blind_planner.models.true_dynamics import ControlAffineDynamics, true_affine_linearisation
+from blind_planner.reach.edge_weights import certified_time_bound
+from blind_planner.reach.facet import FacetReachability, ModelBatch, facet_reachability, tile_remainder
 
 FACET_NAMES = ("-x1", "+x1", "-x2", "+x2")
 FACET_LETTERS = ("L", "R", "D", "U")
@@ -284,7 +284,7 @@ def main(argv=None) -> int:
               f"fraction {a['fraction']:.4f}  (side leaks {a['side_leaks']}, exit failures {a['exit_failures']})  "
               f"median T {', '.join(f'{k} {v:.2f}' for k, v in med.items())}", file=out)
 
-    from ..predicted_reachability import UNCERTAIN, predicted_reachability
+    from blind_planner.reach.predicted import UNCERTAIN, predicted_reachability
 
     rng = np.random.default_rng(args.seed)
     ident = rng.choice(len(lo), min(args.identified, len(lo)), replace=False)

@@ -15,7 +15,7 @@ Two stages:
    Identification emulations (``--ident``): ``radius`` (observed tiles within ``--radius`` m of the
    start) and ``approach`` (observed tiles within ``--radius`` m of the straight segment from the
    start to the decision point, i.e. the tiles a robot has seen on its way there).
-2. Confirmation (``--confirm``): full :func:`~blind_planner.closed_loop.run_closed_loop` runs for
+2. Confirmation (``--confirm``): full :func:`~blind_planner.run.in_process.run_closed_loop` runs for
    every lambda, at most ``--jobs`` (<= 2) processes at a time, with their metrics and wall time.
 
 Run: ``python -m blind_planner.tools.scenario_search [--quick] [--confirm N] [--json out.json]``.
@@ -33,11 +33,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..abstraction import FAILURE
-from ..abstraction_builder import AbstractionBuilder
-from ..config import Scenario
-from ..dynamics import true_affine_linearisation
-from ..planner_core import PlannerCore
+from blind_planner.abstraction.builder import AbstractionBuilder
+from blind_planner.abstraction.document import FAILURE
+from blind_planner.cores.planner import PlannerCore
+from blind_planner.models.true_dynamics import true_affine_linearisation
+from blind_planner.scenario.config import Scenario
 
 BASE = Path(__file__).resolve().parents[2] / "config" / "case_study.yaml"
 LAMBDAS = (1.0, 300.0)
@@ -216,10 +216,10 @@ def blind_action_survey(centers, dists, n_samples: int = 1000, h: float = 1.0, b
     """Blind-tile actions of an ``h`` tile at each centre, Theta predicted from the TRUE linearisation
     at distance ``d`` BEHIND the motion (where the robot came from), for every facet: admissible, T,
     rho, the rollout exit probabilities per facet and the paper's intended probability."""
-    from .. import exit_probability
-    from ..geometry import Box
-    from ..models import predicted_model_set
-    from ..nominal_model import select_nominal_model, worst_case_exit_time
+    from blind_planner.blind import exit_probability
+    from blind_planner.blind.nominal_model import select_nominal_model, worst_case_exit_time
+    from blind_planner.geometry.boxes import Box
+    from blind_planner.models.affine import predicted_model_set
 
     s = Scenario.load(base)
     dyn = s.dynamics()
@@ -255,7 +255,7 @@ def blind_action_survey(centers, dists, n_samples: int = 1000, h: float = 1.0, b
 
 # ---------------------------------------------------------------------------------------- confirm
 def _closed_loop_job(args) -> dict:
-    from ..closed_loop import run_closed_loop
+    from blind_planner.run.in_process import run_closed_loop
 
     cand, lam, n_samples = args
     scenario = cand.scenario(lam, n_samples)
@@ -280,7 +280,7 @@ def explain_closed_loop(cand: Candidate, lam: float, n_samples: int | None = Non
     enters no blind tile after one that did (or, if the route never leaves the blind region, the last
     replan before the robot went blind) it prints the route and re-solves the same abstraction for
     every lambda and without blind actions, so the costs of both routes can be compared."""
-    from .. import closed_loop
+    from blind_planner.run import in_process as closed_loop
 
     records = []
 

@@ -14,8 +14,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from blind_planner.mdp import MDP
-from blind_planner.ssp import METHODS, solve_ssp
+from blind_planner.planning.mdp import MDP
+from blind_planner.planning.ssp import METHODS, solve_ssp
 
 
 # ---------------------------------------------------------------------------------------------- generators

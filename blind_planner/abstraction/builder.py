@@ -1,0 +1,348 @@
+"""Builds the :class:`~blind_planner.abstraction.document.Abstraction` from the partition and the identified
+models (the identification node's algorithm, free of ROS).
+
+* Identified observed tiles: facet reachability under the identified model with the side/exit
+  margins and the within-tile nonlinear remainder (paper eqs. reachOriginal1-4, DESIGN §7.3);
+  certified facets weigh the exit-time bound (paper §III-C).
+* Unidentified observed tiles: predicted reachability from the Lipschitz bounds (paper eqs.
+  reachableCondition / nonreachableCondition); certified facets weigh the worst-case time bound,
+  uncertain ones the exploration weight (paper eq. uncertainWeights).
+* Blind tiles: nominal model and vertex inputs by the volume maximisation (paper eq.
+  bigOptimization), exit-facet probabilities (rollout of the executed schedule by default, the
+  paper's volume ratio kept alongside), time bound worst case over the certified set (DESIGN §7.8).
+
+Blind-tile results depend on the tile, the facet and Theta (the nearest identified tile's model and
+its distance). They are cached per (tile, facet) and re-solved only when the nearest identified
+tile is at most :data:`REFRESH_RATIO` times as far as the one they were solved with: each solve
+costs ~0.5 s (volume maximisation plus rollouts), and a slightly closer reference changes Theta's
+radii (proportional to the distance, eps_c to its square) little.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from blind_planner.abstraction.document import (
+    BOUNDARY,
+    CERTIFIED,
+    EXCLUDED,
+    FAILURE,
+    UNCERTAIN,
+    Abstraction,
+    BlindAction,
+    ObservedAction,
+    TileInfo,
+)
+from blind_planner.geometry.boxes import Box
+from blind_planner.geometry.partition import Partition, entry_facet_index
+from blind_planner.models.affine import AffineModel, ModelSet, predicted_model_set
+from blind_planner.reach import edge_weights
+from blind_planner.reach import facet as reachability
+from blind_planner.reach import predicted as predicted_reachability
+from blind_planner.scenario.config import Scenario
+
+#: A blind action is re-solved when its nearest identified tile is at most this fraction as far away.
+REFRESH_RATIO = 0.5
+
+
+@dataclass(frozen=True)
+class BlindFacetSolution:
+    """The cached, neighbour-independent result for one (blind tile, exit facet)."""
+
+    time_bound: float                 # s, worst case over Theta_reach
+    model: AffineModel                # nominal model
+    vertex_inputs: np.ndarray         # (2^n, m)
+    p_facets: np.ndarray              # (2n,) exit probability per facet (estimator in use)
+    stuck: float                      # probability of no exit within the rollout's time cap
+    p_paper: np.ndarray               # (2n,) the paper's volume-ratio estimate
+    log_volume_ratio: float
+
+
+@dataclass
+class BuildStats:
+    """What the last build computed (for status and benchmarks)."""
+
+    wall_time_s: float = 0.0
+    blind_solved: int = 0
+    blind_cached: int = 0
+    identified_tiles: int = 0
+    predicted_tiles: int = 0
+    details: dict = field(default_factory=dict)
+
+
+class AbstractionBuilder:
+    """Holds the partition and identified models; ``build()`` returns a fresh abstraction."""
+
+    def __init__(self, scenario: Scenario):
+        self.s = scenario
+        self.input_box = scenario.input_box
+        self.L_df = float(scenario["lipschitz.L_df"])
+        self.L_g = float(scenario["lipschitz.L_g"])
+        self.h_min = float(scenario["partition.h_min"])
+        self.blind_boxes = scenario.blind_regions
+        self.partition = Partition.coarse(scenario.workspace, float(scenario["partition.coarse_size"]),
+                                          self.blind_boxes)
+        self.partition.refine_regions(self.blind_boxes, self.h_min)
+        self.target = scenario.target   # the goal the partition is refined toward (set_target changes it)
+        self.partition.refine_segment(scenario.start, self.target, self.h_min)
+        self.models: dict[int, AffineModel] = {}
+        self.version = 0
+        #: (tile, facet) -> (reference distance, result, reference tile id, reference model)
+        self._blind_cache: dict[tuple[int, int], tuple] = {}
+        self.stats = BuildStats()
+        rp = scenario["reachability"]
+        self.exit_margin = float(rp["exit_margin"]) or 1e-3
+        self.side_margin = float(rp["side_margin"])
+        self.bounds_reference = rp["bounds_reference"]
+        rk = scenario["risk"]
+        self.estimator = rk["estimator"]
+        self.n_samples = int(rk["n_samples"])
+        self.risk_seed = int(rk["seed"])
+        self.robust_schedule = rk["schedule"] == "robust"
+        ex = scenario["exploration"]
+        self.C_u, self.beta_u, self.p_prior = float(ex["C_u"]), float(ex["beta_u"]), float(ex["p_prior"])
+        self.dt = scenario.dt
+
+    # ------------------------------------------------------------------ updates
+    def set_target(self, goal, x) -> bool:
+        """A new goal: refine along the segment from ``x`` (last known position) to it; True if tiles changed."""
+        self.target = np.asarray(goal, dtype=float).copy()
+        return self.refine_toward_target(x)
+
+    def refine_toward_target(self, x) -> bool:
+        """Refine along the segment from ``x`` to the target (paper §III-B); True if tiles changed.
+
+        Children of an identified tile inherit its model, re-centred (no data are thrown away).
+        """
+        before = self.partition.version
+        created = self.partition.refine_segment(np.asarray(x, dtype=float), self.target, self.h_min)
+        for tid in created:
+            parent = self.partition.parent_of(tid)
+            while parent is not None and parent not in self.models:
+                parent = self.partition.parent_of(parent)
+            if parent is not None and parent in self.models:
+                self.models[tid] = self.models[parent].recentered(self.partition.box(tid).center)
+        for tid in list(self.models):
+            if tid not in self.partition:
+                del self.models[tid]
+        return self.partition.version != before
+
+    def add_identified(self, tile_id: int, model: AffineModel) -> None:
+        self.models[tile_id] = model.recentered(self.partition.box(tile_id).center)
+
+    def nearest_identified(self, x) -> tuple[int, AffineModel] | None:
+        """The identified tile whose centre is nearest ``x`` (ties: lowest id)."""
+        if not self.models:
+            return None
+        x = np.asarray(x, dtype=float)
+        best = min(self.models, key=lambda t: (float(np.linalg.norm(self.models[t].x_ref - x)), t))
+        return best, self.models[best]
+
+    def prior_for(self, tile_id: int) -> AffineModel | None:
+        """Prior model for identifying ``tile_id``: the nearest identified tile's model, re-centred."""
+        box = self.partition.box(tile_id)
+        near = self.nearest_identified(box.center)
+        return None if near is None else near[1].recentered(box.center)
+
+    def model_sets(self, center) -> list[ModelSet]:
+        """Theta candidates for a tile centred at ``center`` (paper eq. dynamicsBounds, centred form)."""
+        if not self.models:
+            return []
+        if self.bounds_reference == "nearest":
+            return [predicted_model_set(self.nearest_identified(center)[1], center, self.L_df, self.L_g)]
+        return [predicted_model_set(m, center, self.L_df, self.L_g) for _, m in sorted(self.models.items())]
+
+    # ------------------------------------------------------------------ build
+    def build(self, stamp_ns: int = 0) -> Abstraction:
+        t0 = time.perf_counter()
+        self.version += 1
+        p = self.partition
+        ids = p.tile_ids()
+        infos = {tid: TileInfo(tid, p.box(tid), p.is_blind(tid), self.models.get(tid)) for tid in ids}
+        stats = BuildStats()
+        ident = [t for t in ids if not infos[t].blind and t in self.models]
+        pred = [t for t in ids if not infos[t].blind and t not in self.models]
+        blind = [t for t in ids if infos[t].blind]
+        labels: dict[int, list[str]] = {}
+        exit_time: dict[int, np.ndarray] = {}
+        controls: dict[int, np.ndarray] = {}
+        if ident:
+            lo = np.array([p.box(t).lo for t in ident])
+            hi = np.array([p.box(t).hi for t in ident])
+            batch = reachability.ModelBatch.from_models([self.models[t] for t in ident])
+            rem = reachability.tile_remainder(lo, hi, batch.x_ref, self.input_box, self.L_df, self.L_g)
+            fr = reachability.facet_reachability(lo, hi, batch, self.input_box, exit_margin=self.exit_margin,
+                                                 side_margin=self.side_margin, remainder=rem)
+            times = edge_weights.certified_time_bound(lo, hi, fr.exit_speed_guaranteed)
+            for i, t in enumerate(ident):
+                labels[t] = [CERTIFIED if fr.feasible[i, k] else EXCLUDED for k in range(2 * p.n)]
+                controls[t] = fr.vertex_controls[i]
+                exit_time[t] = np.where(fr.feasible[i], times[i], np.inf)
+        stats.identified_tiles = len(ident)
+        if pred:
+            lab, times = self._predicted_labels(pred)
+            labels.update(lab)
+            exit_time.update(times)
+        stats.predicted_tiles = len(pred)
+        # Observed actions: one per (facet, neighbour); exploration weights need the graph first.
+        edges = []   # (tile, facet, neighbour, label)
+        for t in ident + pred:
+            for k in range(2 * p.n):
+                nbrs = p.neighbors(t, k)
+                if not nbrs:
+                    labels[t][k] = BOUNDARY
+                    continue
+                if labels[t][k] == EXCLUDED:
+                    continue
+                for nb in nbrs:
+                    label = labels[t][k]
+                    if len(nbrs) > 1 or self._facet_larger(t, k, nb.tile_id):
+                        label = UNCERTAIN   # paper §III-C: facet larger than the neighbour's entry facet
+                    edges.append((t, k, nb.tile_id, label))
+        if edges:
+            e_from = np.array([e[0] for e in edges])
+            e_to = np.array([e[2] for e in edges])
+            unc = np.array([e[3] == UNCERTAIN for e in edges])
+            length = np.array([p.box(e[0]).size[e[1] // 2] for e in edges])
+            w_unc = edge_weights.uncertain_edge_weights(e_from, e_to, unc, length, self.C_u, self.beta_u,
+                                                        self.p_prior)
+            for i, (t, k, nb, label) in enumerate(edges):
+                cost = float(exit_time[t][k]) if label == CERTIFIED else float(w_unc[i])
+                vc = controls[t][k] if t in controls else None
+                if vc is not None and not np.all(np.isfinite(vc)):
+                    vc = None
+                infos[t].observed_actions.append(ObservedAction(k, nb, label, cost, vc))
+        for t in ident + pred:
+            infos[t].facet_labels = labels[t]
+        for t in blind:
+            self._blind_tile(infos[t], stats)
+        stats.wall_time_s = time.perf_counter() - t0
+        self.stats = stats
+        target_tile = p.locate(self.target)
+        return Abstraction(self.version, stamp_ns, infos, target_tile, p.version)
+
+    def _facet_larger(self, tile: int, k: int, nbr: int) -> bool:
+        mine = self.partition.box(tile)
+        theirs = self.partition.box(nbr)
+        axis = k // 2
+        other = [d for d in range(self.partition.n) if d != axis]
+        return bool(np.any(mine.size[other] > theirs.size[other] * (1 + 1e-9)))
+
+    def _predicted_labels(self, tiles: list[int]):
+        """Labels and worst-case exit-time bounds of unidentified observed tiles (paper §III-A)."""
+        p = self.partition
+        labels: dict[int, list[str]] = {}
+        times: dict[int, np.ndarray] = {}
+        if not self.models:
+            for t in tiles:
+                labels[t] = [UNCERTAIN] * (2 * p.n)
+                times[t] = np.full(2 * p.n, np.inf)
+            return labels, times
+        lo = np.array([p.box(t).lo for t in tiles])
+        hi = np.array([p.box(t).hi for t in tiles])
+        refs = reachability.ModelBatch.from_models([m for _, m in sorted(self.models.items())])
+        rem = reachability.tile_remainder(lo, hi, 0.5 * (lo + hi), self.input_box, self.L_df, self.L_g)
+        res = predicted_reachability.predicted_reachability(
+            lo, hi, refs, self.input_box, self.L_df, self.L_g, reference=self.bounds_reference,
+            exit_margin=self.exit_margin, side_margin=self.side_margin, remainder=rem)
+        tb = edge_weights.certified_time_bound(lo, hi, res.exit_speed_worst - rem[:, None])
+        names = {predicted_reachability.CERTIFIED: CERTIFIED, predicted_reachability.UNCERTAIN: UNCERTAIN,
+                 predicted_reachability.EXCLUDED: EXCLUDED}
+        for i, t in enumerate(tiles):
+            labels[t] = [names[int(v)] for v in res.labels[i]]
+            times[t] = np.where(res.labels[i] == predicted_reachability.CERTIFIED, tb[i], np.inf)
+        return labels, times
+
+    def _blind_tile(self, info: TileInfo, stats: BuildStats) -> None:
+        """Nominal model, inputs, outcomes and time bound for every facet of a blind tile (paper §IV-A)."""
+        p = self.partition
+        box = info.box
+        near = self.nearest_identified(box.center)
+        labels = []
+        for k in range(2 * p.n):
+            nbrs = p.neighbors(info.tile_id, k)
+            if not nbrs or near is None:
+                labels.append(BOUNDARY if not nbrs else UNCERTAIN)
+                continue
+            ref_id, ref_model = near
+            dist = float(np.linalg.norm(ref_model.x_ref - box.center))
+            cached = self._blind_cache.get((info.tile_id, k))
+            # Re-solve when the reference got materially closer (Theta's radii halved) or the
+            # reference tile's model was re-identified. The cache holds per-facet results;
+            # successor tiles are looked up afresh every build, so a neighbour split by a later
+            # refinement is never referred to by a stale id.
+            # (A reference refined away lives on, re-centred, in its children: still the same model.)
+            same_reference_model = cached is not None and self.models.get(cached[2], cached[3]) is cached[3]
+            if cached is not None and same_reference_model and dist > REFRESH_RATIO * cached[0] - 1e-9:
+                solved = cached[1]
+                stats.blind_cached += 1
+            else:
+                theta = predicted_model_set(ref_model, box.center, self.L_df, self.L_g)
+                solved = self._solve_blind_facet(info.tile_id, box, k, theta)
+                self._blind_cache[(info.tile_id, k)] = (dist, solved, ref_id, ref_model)
+                stats.blind_solved += 1
+            if solved is None:
+                labels.append(EXCLUDED)
+                continue
+            labels.append(CERTIFIED)
+            intended = max(nbrs, key=lambda nb: (self._overlap(nb), -nb.tile_id)).tile_id
+            outcomes = self._facet_outcomes(info.tile_id, solved.p_facets, solved.stuck)
+            paper = self._facet_outcomes(info.tile_id, solved.p_paper)
+            info.blind_actions.append(BlindAction(k, intended, solved.time_bound, solved.model, solved.vertex_inputs,
+                                                  outcomes, paper, solved.log_volume_ratio))
+        info.facet_labels = labels
+
+    @staticmethod
+    def _overlap(nb) -> float:
+        extent = np.asarray(nb.overlap_hi) - np.asarray(nb.overlap_lo)
+        return float(np.prod(extent[extent > 0])) if np.any(extent > 0) else 0.0
+
+    def _solve_blind_facet(self, tile_id: int, box: Box, k: int, theta: ModelSet) -> BlindFacetSolution | None:
+        from blind_planner.blind import exit_probability
+        from blind_planner.blind.nominal_model import select_nominal_model, worst_case_exit_time
+
+        sol = select_nominal_model(box, k, theta, self.input_box, method="alternating",
+                                   side_margin=self.side_margin, exit_margin=max(self.exit_margin, 0.1))
+        if not sol.admissible:
+            return None
+        T = worst_case_exit_time(box, k, sol)
+        if not np.isfinite(T):
+            return None
+        seed = self.risk_seed + 7919 * tile_id + 31 * k
+        paper = exit_probability.paper_exit_probabilities(box, sol.vertex_inputs, theta, n_samples=self.n_samples,
+                                                          seed=seed)
+        if self.estimator == "paper":
+            p_facets, stuck = paper.p, 0.0
+        else:
+            roll = exit_probability.tile_rollout_probabilities(box, k, sol, theta, self.dt,
+                                                               n_samples=self.n_samples, seed=seed,
+                                                               robust=self.robust_schedule, input_box=self.input_box)
+            p_facets, stuck = roll.p, roll.stuck
+        return BlindFacetSolution(float(T), sol.model, sol.vertex_inputs, np.asarray(p_facets, dtype=float),
+                                  float(stuck), np.asarray(paper.p, dtype=float), float(sol.log_volume_ratio))
+
+    def _facet_outcomes(self, tile_id: int, p_facets, stuck: float = 0.0) -> dict:
+        """Facet probabilities -> successor tiles (split by shared area when a facet faces several);
+        boundary facets -> FAILURE; 'stuck' (no exit within the time cap) -> stay in the tile."""
+        out: dict = {}
+        for k, pk in enumerate(np.asarray(p_facets, dtype=float)):
+            if pk <= 0:
+                continue
+            nbrs = self.partition.neighbors(tile_id, k)
+            if not nbrs:
+                out[FAILURE] = out.get(FAILURE, 0.0) + float(pk)
+                continue
+            areas = np.array([self._overlap(nb) for nb in nbrs])
+            weights = areas / areas.sum() if areas.sum() > 0 else np.full(len(nbrs), 1.0 / len(nbrs))
+            for nb, w in zip(nbrs, weights):
+                out[nb.tile_id] = out.get(nb.tile_id, 0.0) + float(pk) * float(w)
+        if stuck > 0:
+            out[tile_id] = out.get(tile_id, 0.0) + float(stuck)
+        total = sum(out.values())
+        return {d: v / total for d, v in out.items()} if total > 0 else {FAILURE: 1.0}
+
+
+__all__ = ["AbstractionBuilder", "BuildStats", "entry_facet_index"]

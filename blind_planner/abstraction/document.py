@@ -1,0 +1,174 @@
+"""The abstraction: tiles, their facets' labels and weights, identified and nominal models.
+
+This is the document the identification node publishes on ``blind_planner/abstraction`` and the
+planner and controller read (JSON via :meth:`Abstraction.to_dict`). It is the planner-facing
+summary of paper §III (observed tiles: certified / uncertain / excluded facets with weights and
+vertex controls) and §IV-A (blind tiles: nominal model, vertex inputs, exit-facet probabilities,
+time bound).
+
+Actions are ``(tile, facet, successor)``: a facet that faces several smaller neighbours gives one
+action per neighbour (and those are uncertain, paper §III-C).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from blind_planner.geometry.boxes import Box
+from blind_planner.models.affine import AffineModel
+
+FAILURE = "failure"
+
+#: Facet labels.
+CERTIFIED, UNCERTAIN, EXCLUDED, BOUNDARY = "certified", "uncertain", "excluded", "boundary"
+
+
+@dataclass
+class ObservedAction:
+    """A deterministic transition of an observed tile (paper §IV-B, Remark 1)."""
+
+    facet: int
+    successor: int
+    label: str                      # CERTIFIED or UNCERTAIN
+    cost: float                     # s (time bound) or exploration weight (paper eq. uncertainWeights)
+    vertex_controls: np.ndarray | None = None   # (2^n, m), certified facets of identified tiles
+
+    def to_dict(self) -> dict:
+        return {"facet": self.facet, "successor": self.successor, "label": self.label, "cost": float(self.cost),
+                "vertex_controls": None if self.vertex_controls is None else np.asarray(self.vertex_controls).tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ObservedAction:
+        vc = d.get("vertex_controls")
+        return cls(int(d["facet"]), int(d["successor"]), d["label"], float(d["cost"]),
+                   None if vc is None else np.asarray(vc, dtype=float))
+
+
+@dataclass
+class BlindAction:
+    """A stochastic transition of a blind tile (paper §IV-A/B): nominal model, inputs, outcomes."""
+
+    facet: int
+    successor: int                  # intended successor tile
+    time_bound: float               # s, worst case over the certified set (DESIGN §7.8)
+    nominal: AffineModel
+    vertex_inputs: np.ndarray       # (2^n, m)
+    outcomes: dict                  # successor tile id (int) or FAILURE -> probability (sums to 1)
+    paper_outcomes: dict | None = None   # the paper's volume-ratio estimate, for comparison
+    log_volume_ratio: float = 0.0
+
+    def to_dict(self) -> dict:
+        def enc(o: dict | None):
+            return None if o is None else {str(k): float(v) for k, v in o.items()}
+        return {"facet": self.facet, "successor": self.successor, "time_bound": float(self.time_bound),
+                "nominal": self.nominal.to_dict(), "vertex_inputs": np.asarray(self.vertex_inputs).tolist(),
+                "outcomes": enc(self.outcomes), "paper_outcomes": enc(self.paper_outcomes),
+                "log_volume_ratio": float(self.log_volume_ratio)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> BlindAction:
+        def dec(o: dict | None):
+            return None if o is None else {(k if k == FAILURE else int(k)): float(v) for k, v in o.items()}
+        return cls(int(d["facet"]), int(d["successor"]), float(d["time_bound"]), AffineModel.from_dict(d["nominal"]),
+                   np.asarray(d["vertex_inputs"], dtype=float), dec(d["outcomes"]), dec(d.get("paper_outcomes")),
+                   float(d.get("log_volume_ratio", 0.0)))
+
+
+@dataclass
+class TileInfo:
+    tile_id: int
+    box: Box
+    blind: bool
+    model: AffineModel | None = None          # identified model (observed tiles only)
+    observed_actions: list[ObservedAction] = field(default_factory=list)
+    blind_actions: list[BlindAction] = field(default_factory=list)
+    facet_labels: list[str] = field(default_factory=list)   # (2n,) label per facet, for display
+
+    @property
+    def identified(self) -> bool:
+        return self.model is not None
+
+    def to_dict(self) -> dict:
+        return {"id": self.tile_id, "lo": self.box.lo.tolist(), "hi": self.box.hi.tolist(), "blind": self.blind,
+                "model": None if self.model is None else self.model.to_dict(),
+                "observed_actions": [a.to_dict() for a in self.observed_actions],
+                "blind_actions": [a.to_dict() for a in self.blind_actions],
+                "facet_labels": list(self.facet_labels)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TileInfo:
+        return cls(int(d["id"]), Box(np.asarray(d["lo"]), np.asarray(d["hi"])), bool(d["blind"]),
+                   None if d.get("model") is None else AffineModel.from_dict(d["model"]),
+                   [ObservedAction.from_dict(a) for a in d.get("observed_actions", [])],
+                   [BlindAction.from_dict(a) for a in d.get("blind_actions", [])],
+                   list(d.get("facet_labels", [])))
+
+
+@dataclass
+class Abstraction:
+    """Everything the planner and controller need about the tiles, versioned."""
+
+    version: int
+    stamp_ns: int
+    tiles: dict[int, TileInfo]
+    target_tile: int
+    partition_version: int = 0
+
+    def observed_tiles(self) -> list[int]:
+        return [i for i, t in self.tiles.items() if not t.blind]
+
+    def locate(self, x) -> int | None:
+        """Tile containing ``x`` (half-open boxes, ties to the lowest id); None outside every tile."""
+        x = np.asarray(x, dtype=float)
+        best = None
+        for tid in sorted(self.tiles):
+            box = self.tiles[tid].box
+            if np.all(x >= box.lo) and np.all(x < box.hi):
+                return tid
+            if best is None and box.contains(x):
+                best = tid
+        return best
+
+    def to_dict(self) -> dict:
+        return {"version": self.version, "stamp_ns": self.stamp_ns, "target_tile": self.target_tile,
+                "partition_version": self.partition_version,
+                "tiles": [self.tiles[k].to_dict() for k in sorted(self.tiles)]}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Abstraction:
+        tiles = {int(t["id"]): TileInfo.from_dict(t) for t in d["tiles"]}
+        return cls(int(d["version"]), int(d["stamp_ns"]), tiles, int(d["target_tile"]),
+                   int(d.get("partition_version", 0)))
+
+
+@dataclass
+class Policy:
+    """The planner's output (paper §IV-C): one action per tile, with values and the nominal route."""
+
+    version: int
+    abstraction_version: int
+    stamp_ns: int
+    start_tile: int
+    actions: dict[int, tuple[int, int]]       # tile -> (facet, intended successor)
+    values: dict[int, float]                  # expected cost to go (inf where no proper policy)
+    route: list[int]                          # nominal tile sequence from start_tile to the target
+    lam: float = 1.0
+    goal: list[float] | None = None           # the goal this policy leads to (None: the scenario target)
+
+    def to_dict(self) -> dict:
+        return {"version": self.version, "abstraction_version": self.abstraction_version, "stamp_ns": self.stamp_ns,
+                "start_tile": self.start_tile, "lambda": self.lam,
+                "actions": {str(k): [int(f), int(s)] for k, (f, s) in sorted(self.actions.items())},
+                "values": {str(k): (None if not np.isfinite(v) else float(v)) for k, v in sorted(self.values.items())},
+                "route": [int(r) for r in self.route],
+                "goal": None if self.goal is None else [float(v) for v in self.goal]}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Policy:
+        return cls(int(d["version"]), int(d["abstraction_version"]), int(d["stamp_ns"]), int(d["start_tile"]),
+                   {int(k): (int(v[0]), int(v[1])) for k, v in d["actions"].items()},
+                   {int(k): (float("inf") if v is None else float(v)) for k, v in d["values"].items()},
+                   [int(r) for r in d["route"]], float(d.get("lambda", 1.0)),
+                   None if d.get("goal") is None else [float(v) for v in d["goal"]])

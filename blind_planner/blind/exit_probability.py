@@ -1,0 +1,400 @@
+"""Exit-facet probabilities of a blind tile by Monte Carlo over Theta (paper §IV-A, DESIGN §7.6).
+
+Two estimators, both returning :class:`ExitProbabilities`:
+
+* :func:`paper_exit_probabilities` — the paper's ``p_k = Vol(Theta_reach^k(u)) / Vol(Theta)``: the
+  fraction of models, uniform over Theta, for which the vertex conditions of facet ``k`` hold with
+  the fixed vertex inputs (paper eq. thetaReach^k). They certify the *state-feedback* law.
+* :func:`rollout_exit_probabilities` — beyond the paper: play the open-loop schedule actually
+  executed (open_loop.py) under every sampled model and count the facet crossed first (DESIGN §7.6:
+  a blind tile is crossed open loop, which the paper's sets do not describe).
+
+Sampling: Theta is a product of Frobenius balls; each ball (dimension d) is sampled uniformly as
+``centre + eps * U^(1/d) * g / ||g||`` with ``g`` standard normal and ``U`` uniform on [0, 1].
+All randomness comes from ``np.random.default_rng(seed)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from blind_planner.blind.schedule import Leg, OpenLoopSchedule, build_schedule, expm_small
+from blind_planner.errors import ShapeError
+from blind_planner.geometry.boxes import Box, incidence
+from blind_planner.models.affine import ModelSet
+
+#: Two-sided 95 % normal quantile.
+Z95 = 1.959963984540054
+
+
+@dataclass(frozen=True)
+class ExitProbabilities:
+    """Per-facet exit probabilities of one blind tile and action.
+
+    ``p`` ``(2n,)``: the probabilities to use (paper: renormalised; rollout: raw fractions);
+    ``raw`` ``(2n,)``: sample fractions before any renormalisation; ``ci_halfwidth`` ``(2n,)``: 95 %
+    Wilson half-width of ``p``; ``stuck``: fraction of rollout samples that exit no facet before the
+    time cap (0 for the paper's estimator, whose uncertified mass is ``1 - sum(raw)``);
+    ``renormalised``: whether ``p = raw / sum(raw)``.
+    """
+
+    p: np.ndarray
+    ci_halfwidth: np.ndarray
+    raw: np.ndarray
+    n_samples: int
+    stuck: float = 0.0
+    method: str = "paper"
+    renormalised: bool = False
+
+    @property
+    def uncertified(self) -> float:
+        """Probability mass the estimator could not attribute to a facet (``1 - sum(raw)``)."""
+        return float(1.0 - np.sum(self.raw))
+
+    def to_dict(self) -> dict:
+        return {"p": self.p.tolist(), "ci_halfwidth": self.ci_halfwidth.tolist(), "raw": self.raw.tolist(),
+                "n_samples": int(self.n_samples), "stuck": float(self.stuck), "method": self.method,
+                "renormalised": bool(self.renormalised)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ExitProbabilities:
+        return cls(np.array(d["p"], dtype=float), np.array(d["ci_halfwidth"], dtype=float),
+                   np.array(d["raw"], dtype=float), int(d["n_samples"]), float(d.get("stuck", 0.0)),
+                   d.get("method", "paper"), bool(d.get("renormalised", False)))
+
+
+def wilson_halfwidth(counts, n: int, z: float = Z95) -> np.ndarray:
+    """Half-width of the Wilson score interval for ``counts`` successes out of ``n``."""
+    counts = np.asarray(counts, dtype=float)
+    if n <= 0:
+        raise ValueError(f"wilson_halfwidth: n must be > 0, got {n}")
+    phat = counts / n
+    denom = 1.0 + z * z / n
+    return z / denom * np.sqrt(phat * (1.0 - phat) / n + z * z / (4.0 * n * n))
+
+
+def _ball(rng: np.random.Generator, n_samples: int, center: np.ndarray, eps: float) -> np.ndarray:
+    """``n_samples`` points uniform in the Frobenius ball of radius ``eps`` about ``center``."""
+    shape = center.shape
+    d = int(np.prod(shape))
+    if eps == 0.0:
+        return np.broadcast_to(center, (n_samples, *shape)).copy()
+    g = rng.standard_normal((n_samples, d))
+    g /= np.linalg.norm(g, axis=1, keepdims=True)
+    r = eps * rng.random(n_samples) ** (1.0 / d)
+    return center[None] + (g * r[:, None]).reshape(n_samples, *shape)
+
+
+def sample_model_set(theta: ModelSet, n_samples: int, seed=0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Uniform samples of Theta: ``A`` ``(N, n, n)``, ``B`` ``(N, n, m)``, ``c`` ``(N, n)`` (about
+    ``theta.center.x_ref``). ``seed`` is an int or a ``np.random.Generator``. A, B, c are drawn in
+    that order."""
+    if n_samples <= 0:
+        raise ValueError(f"n_samples: must be > 0, got {n_samples}")
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    c0 = theta.center
+    A = _ball(rng, n_samples, c0.A, float(theta.eps_A))
+    B = _ball(rng, n_samples, c0.B, float(theta.eps_B))
+    c = _ball(rng, n_samples, c0.c, float(theta.eps_c))
+    return A, B, c
+
+
+def reach_membership(box: Box, vertex_inputs, A, B, c, x_ref) -> np.ndarray:
+    """``(N, 2n)`` boolean: sample ``s`` is in Theta_reach^k(u) (paper eq. thetaReach^k).
+
+    Facet ``k``: ``n_i^T (A w_j + B u_j + c) <= 0`` for every vertex ``j`` and ``i in W_j \\ {k}``,
+    and ``n_k^T (A w_j + B u_j + c) > 0`` for every ``j`` (``w_j = v_j - x_ref``, centred form).
+    The sets are disjoint for different ``k`` (a vertex on facets k and k' would need both signs).
+    """
+    A, B, c = np.asarray(A, float), np.asarray(B, float), np.asarray(c, float)
+    n = box.n
+    U = np.asarray(vertex_inputs, dtype=float)
+    if U.shape != (2**n, B.shape[-1]):
+        raise ShapeError(f"vertex_inputs: expected ({2**n}, {B.shape[-1]}), got {U.shape}")
+    W = box.vertices - np.asarray(x_ref, dtype=float)
+    vel = np.einsum("sij,vj->svi", A, W) + np.einsum("sij,vj->svi", B, U) + c[:, None, :]
+    P = vel @ box.normals.T  # (N, nv, 2n): n_i^T vel_j
+    inc = incidence(n)
+    bad_row = np.any((P > 0) & inc[None], axis=1)  # (N, 2n): some vertex violates facet i's side row
+    exit_ok = np.all(P > 0, axis=1)  # (N, 2n): every vertex moves out through facet k
+    n_bad = bad_row.sum(axis=1, keepdims=True)
+    side_ok = (n_bad - bad_row) == 0  # every row other than facet k's own holds
+    return side_ok & exit_ok
+
+
+def paper_exit_probabilities(
+    box: Box, vertex_inputs, theta: ModelSet, n_samples: int = 10_000, seed=0, renormalise: bool = True
+) -> ExitProbabilities:
+    """The paper's volume-ratio probabilities ``p_k`` by Monte Carlo over Theta (§IV-A).
+
+    Renormalisation as in the paper ("if sum_k p_k < 1, the transition probabilities are normalized
+    so that they sum to one"): ``p = raw / sum(raw)`` when ``0 < sum(raw) < 1``; ``p = raw`` when no
+    sample is certified for any facet (sum 0). DESIGN §7.6: unintended ``raw`` are nearly 0 by
+    construction, so this hands all the uncertified mass to the intended facet; kept as the
+    comparison baseline. ``ci_halfwidth`` is the Wilson half-width of ``raw`` scaled by the same
+    factor (the sum is treated as fixed).
+    """
+    A, B, c = sample_model_set(theta, n_samples, seed)
+    member = reach_membership(box, vertex_inputs, A, B, c, theta.center.x_ref)
+    counts = member.sum(axis=0)
+    raw = counts / n_samples
+    ci = wilson_halfwidth(counts, n_samples)
+    total = float(raw.sum())
+    if renormalise and 0.0 < total < 1.0:
+        return ExitProbabilities(raw / total, ci / total, raw, n_samples, 0.0, "paper", True)
+    return ExitProbabilities(raw.copy(), ci, raw, n_samples, 0.0, "paper", False)
+
+
+# --------------------------------------------------------------------------------------------------
+# Rollout of the executed open-loop schedule (beyond the paper)
+# --------------------------------------------------------------------------------------------------
+
+
+def _remainder_field(rng: np.random.Generator, n_samples: int, n: int, size: np.ndarray, magnitude: float):
+    """A smooth random velocity perturbation per sample with ``||d(x)|| <= magnitude``:
+    ``d_s(x) = magnitude * a_s * sin(omega_s . x + phi_s)``, ``a_s`` a unit vector, ``omega_s`` of
+    scale ``2 pi / tile size`` (one oscillation per tile), ``phi_s`` uniform."""
+    a = rng.standard_normal((n_samples, n))
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    omega = rng.standard_normal((n_samples, n)) * (2.0 * np.pi / size)[None, :] / np.sqrt(n)
+    phi = rng.uniform(0.0, 2.0 * np.pi, n_samples)
+
+    def d(x, idx):
+        return magnitude * a[idx] * np.sin(np.einsum("si,si->s", omega[idx], x) + phi[idx])[:, None]
+
+    return d
+
+
+def _velocity(A, B, c, x_ref, x, u, remainder, idx) -> np.ndarray:
+    """Sampled affine velocity plus the optional remainder field, ``(k, n)``."""
+    return np.einsum("sij,sj->si", A, x - x_ref) + B @ u + c + remainder(x, idx)
+
+
+def rollout_first_exit(
+    box: Box,
+    schedule: OpenLoopSchedule,
+    A,
+    B,
+    c,
+    x_ref,
+    entry_state,
+    t_start: float | None = None,
+    time_cap: float | None = None,
+    substeps: int = 4,
+    remainder=None,
+    tail: str = "hold",
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """First facet of ``box`` crossed by each sampled model under ``schedule`` (vectorised).
+
+    Every sample starts at ``entry_state`` at ``t_start`` (default ``schedule.t0``) and receives
+    ``schedule.input_at(t)``; after the schedule's end the last input is held (``tail="hold"``) or
+    zero (``"zero"``). Integration uses ``substeps`` equal steps per control period: exact (batched
+    matrix exponential, the input being constant on each step) when ``remainder`` is None, else RK4
+    with the extra velocity ``remainder(x, idx)`` (states ``(k, n)`` of the samples ``idx`` ->
+    ``(k, n)``). A crossing between two steps is
+    attributed to the facet reached first by linear interpolation. Returns ``labels`` ``(N,)`` (facet
+    index, -1 when no facet is crossed within ``time_cap`` s after ``t_start``; default
+    ``max(3 x remaining schedule, 1 s)``), exit times ``(N,)`` (NaN if stuck) and exit points ``(N, n)``.
+    """
+    A, B, c = np.asarray(A, float), np.asarray(B, float), np.asarray(c, float)
+    N, n = c.shape
+    m = B.shape[-1]
+    x_ref = np.asarray(x_ref, dtype=float)
+    if tail not in ("hold", "zero"):
+        raise ValueError(f"tail: expected 'hold' or 'zero', got {tail!r}")
+    x0 = np.asarray(entry_state, dtype=float).reshape(-1)
+    if x0.shape != (n,):
+        raise ShapeError(f"entry_state: expected shape ({n},), got {x0.shape}")
+    if not box.contains(x0, tol=1e-6):
+        raise ValueError(f"entry_state {x0.tolist()} is not in the tile {box.bounds()}")
+    t_start = schedule.t0 if t_start is None else float(t_start)
+    if time_cap is None:
+        time_cap = max(3.0 * (schedule.end_time - t_start), 1.0)
+    t_end = t_start + float(time_cap)
+    dt = schedule.dt
+    h_nom = dt / max(1, int(substeps))
+    b0 = c - np.einsum("sij,j->si", A, x_ref)  # intercept at the origin per sample
+
+    cache: dict[float, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+    def exact_step(h):
+        key = round(h, 12)
+        if key not in cache:
+            M = np.zeros((N, n + m + 1, n + m + 1))
+            M[:, :n, :n] = A
+            M[:, :n, n:n + m] = B
+            M[:, :n, -1] = b0
+            E = expm_small(M * h)
+            cache[key] = (E[:, :n, :n], E[:, :n, n:n + m], E[:, :n, -1])
+        return cache[key]
+
+    def input_at(t):
+        u = schedule.input_at(t)
+        if u is None:
+            return schedule.inputs[-1] if tail == "hold" else np.zeros(m)
+        return u
+
+    labels = np.full(N, -1, dtype=int)
+    times = np.full(N, np.nan)
+    points = np.full((N, n), np.nan)
+    normals, offsets = box.normals, box.offsets
+    # Compact arrays of the samples still inside (re-sliced only when some leave).
+    idx = np.arange(N)
+    x = np.broadcast_to(x0, (N, n)).copy()
+    g_prev = np.minimum(x @ normals.T - offsets, 0.0)
+    A_a, B_a, c_a = A, B, c
+    steps: dict[float, tuple] = {}
+
+    def step_arrays(h):
+        key = round(h, 12)
+        if key not in steps:
+            steps[key] = tuple(arr[idx] for arr in exact_step(h))
+        return steps[key]
+
+    t = t_start
+    while t < t_end - 1e-12 and idx.size:
+        k = int(np.floor((t - schedule.t0) / dt + 1e-9))
+        t_next = min(schedule.t0 + (k + 1) * dt, t_end)  # the input is constant until the next period
+        u = input_at(t)
+        span = t_next - t
+        nsub = max(1, int(np.ceil(span / h_nom - 1e-9)))
+        h = span / nsub
+        for _ in range(nsub):
+            if not idx.size:
+                break
+            if remainder is None:
+                Phi, Gam, gam = step_arrays(h)
+                xn = np.einsum("sij,sj->si", Phi, x) + Gam @ u + gam
+            else:
+                k1 = _velocity(A_a, B_a, c_a, x_ref, x, u, remainder, idx)
+                k2 = _velocity(A_a, B_a, c_a, x_ref, x + 0.5 * h * k1, u, remainder, idx)
+                k3 = _velocity(A_a, B_a, c_a, x_ref, x + 0.5 * h * k2, u, remainder, idx)
+                k4 = _velocity(A_a, B_a, c_a, x_ref, x + h * k3, u, remainder, idx)
+                xn = x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+            g_new = xn @ normals.T - offsets
+            out = np.any(g_new > 0, axis=1)
+            if np.any(out):
+                gp, gn = g_prev[out], g_new[out]
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    frac = np.where(gn > 0, gp / (gp - gn), np.inf)
+                f = np.argmin(frac, axis=1)
+                fr = np.clip(frac[np.arange(f.size), f], 0.0, 1.0)
+                o = idx[out]
+                labels[o] = f
+                times[o] = t + fr * h
+                points[o] = x[out] + fr[:, None] * (xn[out] - x[out])
+                keep = ~out
+                idx, x, g_prev = idx[keep], xn[keep], g_new[keep]
+                A_a, B_a, c_a = A[idx], B[idx], c[idx]
+                steps.clear()
+            else:
+                x, g_prev = xn, g_new
+            t += h
+        t = t_next
+    return labels, times, points
+
+
+def rollout_exit_probabilities(
+    box: Box,
+    schedule_or_vertex_inputs,
+    theta: ModelSet,
+    entry_state=None,
+    n_samples: int = 10_000,
+    seed=0,
+    t_start: float | None = None,
+    time_cap: float | None = None,
+    substeps: int = 4,
+    remainder: float = 0.0,
+    tail: str = "hold",
+    exit_facet: int | None = None,
+    model=None,
+    dt: float = 0.05,
+    max_time: float = 60.0,
+) -> ExitProbabilities:
+    """Exit probabilities of ``box`` under the open-loop schedule actually executed (DESIGN §7.6).
+
+    ``schedule_or_vertex_inputs``: an :class:`OpenLoopSchedule` (``entry_state`` defaults to its
+    nominal state at ``t_start``), or vertex inputs ``(2^n, m)``, from which a one-tile schedule is
+    built with ``exit_facet``, ``model`` (default ``theta.center``), ``dt`` and ``max_time``
+    (``entry_state`` then required). Models are sampled uniformly from Theta (seeded); with
+    ``remainder > 0`` (m/s) each sample also gets a bounded smooth random velocity field
+    ``||d(x)|| <= remainder`` to stand for the within-tile nonlinearity (DESIGN §7.3). ``p = raw`` are
+    the fractions of samples leaving through each facet first (not renormalised); ``stuck`` is the
+    fraction leaving none within the time cap, so ``sum(p) + stuck = 1``.
+    """
+    if isinstance(schedule_or_vertex_inputs, OpenLoopSchedule):
+        schedule = schedule_or_vertex_inputs
+        if entry_state is None:
+            t_s = schedule.t0 if t_start is None else t_start
+            k = schedule.step_index(t_s)
+            if abs(schedule.t0 + k * schedule.dt - t_s) > 1e-9:
+                raise ValueError("entry_state: needed when t_start is not on the schedule's control grid")
+            entry_state = schedule.nominal_states[k]
+    else:
+        if exit_facet is None or entry_state is None:
+            raise ValueError("rollout_exit_probabilities: vertex inputs need exit_facet and entry_state")
+        leg = Leg(box, exit_facet, theta.center if model is None else model, schedule_or_vertex_inputs)
+        schedule = build_schedule(entry_state, [leg], dt, max_time)
+    rng = np.random.default_rng(seed)
+    A, B, c = sample_model_set(theta, n_samples, rng)
+    field_fn = _remainder_field(rng, n_samples, box.n, box.size, float(remainder)) if remainder > 0 else None
+    labels, _, _ = rollout_first_exit(box, schedule, A, B, c, theta.center.x_ref, entry_state, t_start,
+                                      time_cap, substeps, field_fn, tail)
+    counts = np.array([np.sum(labels == k) for k in range(2 * box.n)])
+    raw = counts / n_samples
+    stuck = float(np.mean(labels < 0))
+    return ExitProbabilities(raw.copy(), wilson_halfwidth(counts, n_samples), raw, n_samples, stuck, "rollout", False)
+
+
+def default_entry_states(box: Box, exit_facet: int, inset: float = 1e-9) -> np.ndarray:
+    """``(2n-1, n)`` centres of every facet but the exit facet, moved ``inset`` (relative) inside:
+    where a nominal path coming from a neighbouring tile enters."""
+    pts = [box.facet_center(k) for k in range(2 * box.n) if k != exit_facet]
+    return np.array([p + inset * (box.center - p) for p in pts])
+
+
+def tile_rollout_probabilities(
+    box: Box,
+    exit_facet: int,
+    solution,
+    theta: ModelSet,
+    dt: float,
+    n_samples: int = 10_000,
+    seed=0,
+    robust: bool = False,
+    input_box: Box | None = None,
+    entry_states=None,
+    remainder: float = 0.0,
+    max_time: float = 60.0,
+    substeps: int = 4,
+) -> ExitProbabilities:
+    """Rollout probabilities of one blind action, pooled over entry states (DESIGN §7.6).
+
+    ``solution``: a :class:`~blind_planner.blind.nominal_model.NominalSolution` (its model and vertex
+    inputs; ``robust`` re-chooses the inputs with :func:`open_loop.robust_vertex_inputs`, in
+    ``input_box`` if given). ``entry_states`` ``(E, n)`` default to
+    :func:`default_entry_states` (a blind tile's action does not know where its path will enter);
+    the samples are split evenly over them (seeded per entry) and the counts pooled, so ``p`` is the
+    average over entries. Raises ValueError for an inadmissible solution.
+    """
+    if not getattr(solution, "admissible", False) or solution.model is None:
+        raise ValueError("tile_rollout_probabilities: the solution is inadmissible (no model / inputs)")
+    entries = default_entry_states(box, exit_facet) if entry_states is None else np.atleast_2d(entry_states)
+    leg = Leg(box, exit_facet, solution.model, solution.vertex_inputs, input_box=input_box)
+    rng = np.random.default_rng(seed)
+    seeds = rng.integers(0, 2**63 - 1, size=len(entries))
+    per = max(1, n_samples // len(entries))
+    counts = np.zeros(2 * box.n)
+    n_stuck, total = 0.0, 0
+    for entry, s in zip(entries, seeds):
+        schedule = build_schedule(entry, [leg], dt, max_time, robust=robust, input_box=input_box)
+        r = rollout_exit_probabilities(box, schedule, theta, entry, per, int(s), substeps=substeps,
+                                       remainder=remainder)
+        counts += np.rint(r.raw * per)
+        n_stuck += r.stuck * per
+        total += per
+    raw = counts / total
+    return ExitProbabilities(raw.copy(), wilson_halfwidth(counts, total), raw, total, float(n_stuck / total),
+                             "rollout_robust" if robust else "rollout", False)

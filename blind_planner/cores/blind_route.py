@@ -1,0 +1,74 @@
+"""From the policy to one open-loop schedule across the nominal blind sequence (paper §IV-C).
+
+Starting in the blind tile that contains the entry state, follow the policy's intended successors
+through blind tiles until the first observed tile (paper: ``a_k = pi*(v_k), v_{k+1} = tau(v_k,
+a_k)`` until ``v_K in V_obs``) and hand the legs to :func:`open_loop.build_schedule`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from blind_planner.abstraction.document import Abstraction, Policy
+
+#: Longest nominal blind sequence followed (guards against policy cycles).
+MAX_LEGS = 64
+
+
+def first_blind_tile(entry_state, abstraction: Abstraction, policy: Policy, last_observed_tile=None):
+    """The blind tile the schedule starts in: the one containing ``entry_state``, or, when that
+    one-step prediction still lies in an observed tile, the policy's successor of the last
+    observed tile."""
+    tile = abstraction.locate(entry_state)
+    if tile is not None and abstraction.tiles[tile].blind:
+        return tile
+    for start in (tile, last_observed_tile):
+        if start is not None and start in policy.actions:
+            successor = policy.actions[start][1]
+            if successor in abstraction.tiles and abstraction.tiles[successor].blind:
+                return successor
+    return None
+
+
+def nominal_blind_legs(entry_state, abstraction: Abstraction, policy: Policy, last_observed_tile=None):
+    """``(legs, final_observed_tile)`` for the blind sequence starting at :func:`first_blind_tile`.
+
+    Returns ``([], None)`` when there is no blind tile to start in or no usable policy action.
+    """
+    from blind_planner.blind.schedule import Leg
+
+    tile = first_blind_tile(entry_state, abstraction, policy, last_observed_tile)
+    legs = []
+    seen = set()
+    while tile is not None and abstraction.tiles[tile].blind and tile not in seen and len(legs) < MAX_LEGS:
+        seen.add(tile)
+        action = policy.actions.get(tile)
+        if action is None:
+            return [], None
+        facet, successor = action
+        info = abstraction.tiles[tile]
+        match = [a for a in info.blind_actions if a.facet == facet and a.successor == successor]
+        if not match:
+            return [], None
+        a = match[0]
+        legs.append(Leg(info.box, facet, a.nominal, a.vertex_inputs, tile_id=tile))
+        tile = successor
+    if tile is None or abstraction.tiles[tile].blind:
+        return [], None
+    return legs, tile
+
+
+def build_blind_schedule(entry_state, abstraction: Abstraction, policy: Policy, dt: float, robust: bool = True,
+                         max_time: float = 60.0, input_box=None, last_observed_tile=None):
+    """``(OpenLoopSchedule, expected first observed tile)`` or None when no blind sequence applies."""
+    from blind_planner.blind.schedule import build_schedule
+
+    entry_state = np.asarray(entry_state, dtype=float)
+    legs, final_tile = nominal_blind_legs(entry_state, abstraction, policy, last_observed_tile)
+    if not legs:
+        return None
+    # The entry state may sit outside the first blind box (it was predicted one step ahead).
+    box = legs[0].box
+    entry = np.clip(entry_state, box.lo, box.hi)
+    schedule = build_schedule(entry, legs, dt, max_time=max_time, robust=robust, input_box=input_box)
+    return schedule, final_tile

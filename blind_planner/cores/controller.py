@@ -1,0 +1,262 @@
+"""The controller's decision logic, free of ROS (paper §II-C reach control, §IV-C open loop).
+
+Per control step it takes the measured state (or ``None`` when the gate withheld it), the latest
+abstraction and policy, and the identification's excitation request, and returns the command and
+the mode. Modes:
+
+* ``IDENTIFY`` — unidentified observed tile: play the identification node's excitation input.
+* ``REACH`` — identified observed tile: the piecewise-affine reach controller toward the policy's
+  facet (paper eqs. controller/controllerParameter, Kuhn triangulation).
+* ``BLIND_OPEN_LOOP`` — sight lost: play the time-indexed schedule computed, at the first blind
+  step, from the last observed state over the policy's nominal blind sequence (paper §IV-C).
+* ``RECOVER`` — schedule over, still blind: dead-reckon with the nominal models and keep following
+  the policy from the tile the nominal state is in (a fresh schedule from the old schedule's end
+  state); the watchdog ``control.blind_watchdog_s`` ends the run if sight never returns.
+* ``FINAL_APPROACH`` — in the target tile: drive into the tolerance ball with the identified model.
+* ``DONE`` — inside the tolerance ball: hold position (drift-cancelling input).
+* ``HOLD`` — no usable policy action yet: hold position.
+
+Short dropouts (``control.max_dropout_steps``, :mod:`blind_planner.cores.dead_reckoning`): a missing pose in an
+observed tile that the tracker classes as a dropout is not sight loss. The mode and tile are kept
+and the mode's law is applied to the dead-reckoned state (``IDENTIFY`` repeats the last command, or
+plays the excitation input if one is supplied); events ``dropout`` (first missing step of a gap)
+and ``dropout_recovered`` (pose back, with the gap length). A gap that stops being a dropout
+becomes sight loss from that step on, with the blind schedule predicted from the dead-reckoned
+state.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import lsq_linear
+
+from blind_planner.abstraction.document import Abstraction, Policy
+from blind_planner.cores.dead_reckoning import DropoutTracker
+from blind_planner.geometry.boxes import Box, interpolate_vertex_values
+from blind_planner.models.affine import AffineModel
+from blind_planner.scenario.config import Scenario
+
+
+class Mode(enum.Enum):
+    IDENTIFY = "IDENTIFY"
+    REACH = "REACH"
+    BLIND_OPEN_LOOP = "BLIND_OPEN_LOOP"
+    RECOVER = "RECOVER"
+    FINAL_APPROACH = "FINAL_APPROACH"
+    DONE = "DONE"
+    HOLD = "HOLD"
+
+
+
+def status_level(event: dict) -> str:
+    """Level of the status a controller event is published with (the node and the in-process loop)."""
+    return "error" if event.get("event") == "blind_too_long" else "ok"
+
+
+@dataclass
+class ControlOutput:
+    u: np.ndarray
+    mode: Mode
+    tile: int | None
+    tile_blind: bool
+    events: list[dict] = field(default_factory=list)
+
+
+def bounded_least_squares_input(model: AffineModel, x, desired_xdot, input_box: Box) -> np.ndarray:
+    """Input in the box whose model velocity at ``x`` is closest to ``desired_xdot`` (least squares)."""
+    rhs = np.asarray(desired_xdot, dtype=float) - model.drift(x)
+    res = lsq_linear(model.B, rhs, bounds=(input_box.lo, input_box.hi), method="bvls")
+    return np.clip(res.x, input_box.lo, input_box.hi)
+
+
+class ControllerCore:
+    """Stateful per-step controller; deterministic given the same inputs."""
+
+    def __init__(self, scenario: Scenario, final_gain: float = 2.0):
+        self.scenario = scenario
+        self.input_box = scenario.input_box
+        self.target = scenario.target
+        self.tolerance = float(scenario["target_tolerance"])
+        self.dt = scenario.dt
+        self.watchdog_s = float(scenario["control.blind_watchdog_s"])
+        self.schedule_kind = scenario["risk.schedule"]
+        self.final_gain = final_gain
+        self.mode = Mode.HOLD
+        self.last_x: np.ndarray | None = None
+        self.last_u = np.zeros(scenario.m)
+        self.last_tile: int | None = None
+        self.last_model: AffineModel | None = None
+        self.schedule = None
+        self.schedule_t0_ns = 0
+        self.expected_exit_tile: int | None = None
+        self.expected_exit_box: Box | None = None
+        self.blind_since_ns: int | None = None
+        self.nominal_state: np.ndarray | None = None
+        self.dropouts = DropoutTracker(int(scenario["control.max_dropout_steps"]), self.dt)
+
+    # -- helpers -------------------------------------------------------------------------------
+    def _hold(self, model: AffineModel | None, x) -> np.ndarray:
+        if model is None or x is None:
+            return np.zeros(self.scenario.m)
+        return bounded_least_squares_input(model, x, np.zeros(self.scenario.n), self.input_box)
+
+    def _final_approach(self, model: AffineModel, x, goal) -> np.ndarray:
+        desired = self.final_gain * (goal - x)
+        return bounded_least_squares_input(model, x, desired, self.input_box)
+
+    def _start_schedule(self, t_ns: int, entry_state: np.ndarray, abstraction: Abstraction, policy: Policy) -> bool:
+        from blind_planner.cores.blind_route import build_blind_schedule
+        plan = build_blind_schedule(entry_state, abstraction, policy, self.dt, robust=self.schedule_kind == "robust",
+                                    input_box=self.input_box, last_observed_tile=self.last_tile)
+        if plan is None:
+            self.schedule = None
+            return False
+        self.schedule, self.expected_exit_tile = plan
+        info = abstraction.tiles.get(self.expected_exit_tile) if self.expected_exit_tile is not None else None
+        self.expected_exit_box = info.box if info is not None else None
+        self.schedule_t0_ns = t_ns
+        return True
+
+    # -- the step ------------------------------------------------------------------------------
+    def step(self, t_ns: int, x: np.ndarray | None, abstraction: Abstraction | None, policy: Policy | None,
+             excitation_u: np.ndarray | None) -> ControlOutput:
+        events: list[dict] = []
+        prev_mode = self.mode
+        if x is not None:
+            x = np.asarray(x, dtype=float)
+            gap = self.dropouts.observed(x, abstraction)
+            if gap:
+                events.append({"event": "dropout_recovered", "steps": gap})
+            out = self._observed_step(t_ns, x, abstraction, policy, excitation_u, events)
+        elif self.dropouts.missing(self.last_u):
+            out = self._dropout_step(abstraction, policy, excitation_u, events)
+        else:
+            # Sight loss; after a dropout, the blind logic predicts from the dead-reckoned state.
+            base = self.dropouts.state if self.dropouts.gap > 1 else None
+            out = self._blind_step(t_ns, abstraction, policy, events, base)
+        out.u = np.clip(out.u, self.input_box.lo, self.input_box.hi)
+        self.last_u = out.u
+        self.mode = out.mode
+        if out.mode != prev_mode:
+            events.append({"event": "mode_change", "from": prev_mode.value, "to": out.mode.value})
+        out.events = events
+        return out
+
+    def _observed_step(self, t_ns, x, abstraction, policy, excitation_u, events) -> ControlOutput:
+        if self.blind_since_ns is not None:
+            events.append({"event": "sight_regained", "blind_for_s": (t_ns - self.blind_since_ns) * 1e-9})
+            self.blind_since_ns = None
+            self.nominal_state = None
+        tile = abstraction.locate(x) if abstraction is not None else None
+        if self.schedule is not None or self.expected_exit_tile is not None:
+            # Intended: seen again inside the expected exit tile's box (the tile may have been split by a
+            # refinement on this very step, so its id alone would not do).
+            box = self.expected_exit_box
+            intended = tile == self.expected_exit_tile or (box is not None and box.contains(x))
+            if self.expected_exit_tile is not None and tile is not None and not intended:
+                events.append({"event": "unintended_transition", "expected_tile": self.expected_exit_tile,
+                               "tile": tile})
+            self.schedule = None
+            self.expected_exit_tile = self.expected_exit_box = None
+        self.last_x, self.last_tile = x, tile
+        info = abstraction.tiles.get(tile) if (abstraction is not None and tile is not None) else None
+        model = info.model if info is not None else None
+        if model is not None:
+            self.last_model = model
+        blind = bool(info.blind) if info is not None else False
+        goal = self._goal(policy)
+        goal_tile = abstraction.locate(goal) if abstraction is not None else None
+        if float(np.linalg.norm(x - goal)) <= self.tolerance:
+            return ControlOutput(self._hold(model or self.last_model, x), Mode.DONE, tile, blind)
+        if info is not None and info.blind:
+            # Seen inside a blind tile (its box reaches beyond the blind region): feedback with the
+            # nominal model's reach law for the policy's blind action.
+            action = policy.actions.get(tile) if policy is not None else None
+            for b in (info.blind_actions if action is not None else []):
+                if (b.facet, b.successor) == action:
+                    return ControlOutput(interpolate_vertex_values(info.box, b.vertex_inputs, x), Mode.REACH,
+                                         tile, True)
+            return ControlOutput(self._hold(self.last_model, x), Mode.HOLD, tile, True)
+        if excitation_u is not None or (info is not None and model is None):
+            u = np.zeros(self.scenario.m) if excitation_u is None else np.asarray(excitation_u, dtype=float)
+            return ControlOutput(u, Mode.IDENTIFY, tile, blind)
+        if info is None:
+            return ControlOutput(self._hold(self.last_model, x), Mode.HOLD, tile, blind)
+        if tile == goal_tile:
+            return ControlOutput(self._final_approach(model, x, goal), Mode.FINAL_APPROACH, tile, blind)
+        u = self._reach_input(info, policy, x)
+        if u is not None:
+            return ControlOutput(u, Mode.REACH, tile, blind)
+        return ControlOutput(self._hold(model, x), Mode.HOLD, tile, blind)
+
+    def _goal(self, policy: Policy | None) -> np.ndarray:
+        """The goal in effect: the policy's (it carries run-time goals), else the scenario's target."""
+        return self.target if policy is None or policy.goal is None else np.asarray(policy.goal, dtype=float)
+
+    @staticmethod
+    def _reach_input(info, policy: Policy | None, x: np.ndarray) -> np.ndarray | None:
+        """The reach law of the policy's certified action in an observed tile at ``x``, if there is one."""
+        action = policy.actions.get(info.tile_id) if policy is not None else None
+        for a in (info.observed_actions if action is not None else []):
+            if (a.facet, a.successor) == action and a.vertex_controls is not None:
+                return interpolate_vertex_values(info.box, a.vertex_controls, x)
+        return None
+
+    def _dropout_step(self, abstraction, policy, excitation_u, events) -> ControlOutput:
+        """A dropout step: keep the mode and tile, apply the mode's law to the dead-reckoned state."""
+        if self.dropouts.gap == 1:
+            events.append({"event": "dropout", "steps": 1})
+        x, tile, model = self.dropouts.state, self.last_tile, self.dropouts.model
+        mode = self.mode
+        u = self.last_u
+        if mode is Mode.IDENTIFY:
+            if excitation_u is not None:
+                u = np.asarray(excitation_u, dtype=float)
+        elif mode is Mode.REACH:
+            info = abstraction.tiles.get(tile) if abstraction is not None else None
+            reach = self._reach_input(info, policy, x) if info is not None else None
+            if reach is not None:
+                u = reach
+        elif mode is Mode.FINAL_APPROACH and model is not None:
+            u = self._final_approach(model, x, self._goal(policy))
+        elif mode in (Mode.DONE, Mode.HOLD):
+            u = self._hold(model or self.last_model, x)
+        return ControlOutput(np.asarray(u, dtype=float), mode, tile, False)
+
+    def _blind_step(self, t_ns, abstraction, policy, events, base: np.ndarray | None = None) -> ControlOutput:
+        """Sight loss; ``base``: the state at the previous step (default the last measured pose)."""
+        if self.blind_since_ns is None:
+            self.blind_since_ns = t_ns
+            events.append({"event": "sight_lost"})
+            entry = self.last_x if base is None else base
+            if entry is not None and self.last_model is not None:
+                # One step of the last identified model: the state at the first blind sample.
+                entry = entry + self.dt * self.last_model.velocity(entry, self.last_u)
+            if entry is not None and abstraction is not None and policy is not None:
+                self._start_schedule(t_ns, entry, abstraction, policy)
+        if (t_ns - self.blind_since_ns) * 1e-9 > self.watchdog_s:
+            events.append({"event": "blind_too_long", "blind_for_s": (t_ns - self.blind_since_ns) * 1e-9})
+        if self.schedule is not None:
+            k = int(round((t_ns - self.schedule_t0_ns) * 1e-9 / self.dt))
+            if k < len(self.schedule.inputs):
+                tile = self._nominal_tile(abstraction, k)
+                return ControlOutput(np.asarray(self.schedule.inputs[k]), Mode.BLIND_OPEN_LOOP, tile, True)
+            # Schedule over and still blind: restart from its end state (dead reckoning, RECOVER).
+            end_state = np.asarray(self.schedule.nominal_states[-1])
+            if abstraction is not None and policy is not None and self._start_schedule(
+                    t_ns, end_state, abstraction, policy) and len(self.schedule.inputs) > 0:
+                return ControlOutput(np.asarray(self.schedule.inputs[0]), Mode.RECOVER,
+                                     self._nominal_tile(abstraction, 0), True)
+            self.schedule = None
+        return ControlOutput(self._hold(self.last_model, self.nominal_state if self.nominal_state is not None
+                                        else self.last_x), Mode.RECOVER, None, True)
+
+    def _nominal_tile(self, abstraction: Abstraction | None, k: int) -> int | None:
+        if abstraction is None or self.schedule is None:
+            return None
+        states = self.schedule.nominal_states
+        self.nominal_state = np.asarray(states[min(k, len(states) - 1)])
+        return abstraction.locate(self.nominal_state)

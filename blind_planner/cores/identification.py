@@ -1,0 +1,199 @@
+"""The identification node's per-step logic, free of ROS (paper §III-A, §III-B).
+
+Per control step ``k`` it receives the measured pose (or ``None`` when blind) and the command
+applied over the previous step, and
+
+* on each tile entry with a pose, refines the partition along the segment to the target
+  (paper §III-B) and starts an :class:`~blind_planner.models.identification.OnlineIdentifier` if the tile
+  is observed and not yet identified (prior: the nearest identified tile's model, re-centred);
+* while identifying, feeds the identifier and proposes the next excitation input (the controller
+  plays it in ``IDENTIFY`` mode);
+* when an identification is ready, stores the model and rebuilds the abstraction.
+
+After a tile is identified the identifier keeps collecting the samples of the driving phase; when
+the robot leaves the tile the model is refit on all of them (least squares over every sample
+gathered in the tile, paper §III-A) and the abstraction rebuilt — when
+``identification.refit_while_driving`` is true (off by default: the case study's lambda flip was
+established without it and does not survive it, see docs/ARCHITECTURE.md §7).
+
+The very first identification has no prior: its probes cannot cancel the drift, so the robot may
+leave the start tile before the fit is ready. That identifier then keeps going across the tile
+boundary until it is ready and its model is assigned to the tile where it started. Later ones have
+a prior (drift cancelled from the first step); if the robot still leaves the tile, the identifier
+is paused (its samples kept) and resumed when the robot re-enters the tile, and the new tile gets
+its own.
+
+Short dropouts (``control.max_dropout_steps``, :mod:`blind_planner.cores.dead_reckoning`): a missing pose that
+the tracker classes as a dropout is not sight loss. The identifier (and the driving-phase one) is
+kept and the tile unchanged; no refinement, tile change or refit happens on a missing pose; the
+sample pairs spanning the gap are skipped (a sample needs both measured poses one period apart,
+:func:`~blind_planner.models.identification.finite_difference_samples`); no excitation is proposed, so
+the controller repeats its last command.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from blind_planner.abstraction.builder import AbstractionBuilder
+from blind_planner.abstraction.document import Abstraction
+from blind_planner.cores.dead_reckoning import DropoutTracker
+from blind_planner.models.identification import OnlineIdentifier
+from blind_planner.scenario.config import Scenario
+from blind_planner.scenario.goals import GoalSchedule, ScheduledGoal
+
+#: Core events the identification node publishes as status (the rest stay in the in-process record).
+STATUS_EVENTS = ("tile_identified", "abstraction", "goal_applied")
+
+
+@dataclass
+class IdentificationOutput:
+    abstraction: Abstraction | None          # a new abstraction when it changed, else None
+    excitation_u: np.ndarray | None          # proposed input while identifying, else None
+    tile: int | None
+    events: list[dict] = field(default_factory=list)
+
+
+class IdentificationCore:
+    def __init__(self, scenario: Scenario):
+        self.s = scenario
+        self.builder = AbstractionBuilder(scenario)
+        self.dt = scenario.dt
+        self.tile: int | None = None
+        self.identifier: OnlineIdentifier | None = None
+        self.identifier_tile: int | None = None
+        self.last: tuple[float, np.ndarray | None] | None = None   # (t, x) of the previous step
+        self.abstraction: Abstraction | None = None
+        ip = scenario["identification"]
+        self.max_condition = float(ip["max_condition"])
+        self.min_samples = int(ip["min_samples"])
+        self.excitation_amplitude = float(ip["excitation_amplitude"])
+        self.refit_while_driving = bool(ip["refit_while_driving"])
+        self.driving: OnlineIdentifier | None = None      # keeps gathering samples after identification
+        self.driving_tile: int | None = None
+        self.driving_samples_at_fit = 0
+        self.dropouts = DropoutTracker(int(scenario["control.max_dropout_steps"]), self.dt)
+        self.goals = GoalSchedule.for_scenario(scenario)
+        self.pending_goal: np.ndarray | None = None   # due while there was no pose: applied at the next one
+        #: identifiers (with a prior) of tiles left before their fit was ready, resumed on re-entry
+        self.paused: dict[int, OnlineIdentifier] = {}
+
+    def request_goal(self, goal, stamp_ns: int = 0) -> tuple[str | None, ScheduledGoal | None]:
+        """Queue a goal from ``goal_pose`` (same rule as the planner, :mod:`blind_planner.scenario.goals`)."""
+        return self.goals.request(goal, stamp_ns)
+
+    def _apply_goal(self, goal: np.ndarray, x: np.ndarray, events: list) -> None:
+        """Refine toward a new goal from the pose ``x`` (paper §III-B) and re-target the abstraction."""
+        refined = self.builder.set_target(goal, x)
+        events.append({"event": "goal_applied", "goal": goal.tolist(), "refined": bool(refined)})
+        if not refined:
+            return
+        if self.identifier is not None and self.identifier_tile not in self.builder.partition:
+            events.append({"event": "identification_abandoned", "tile": self.identifier_tile})
+            self.identifier = None
+        if self.tile is not None and self.tile not in self.builder.partition:
+            self.tile = None   # split: the tile containing x is entered anew below
+
+    def _start_identifier(self, tile: int) -> None:
+        box = self.builder.partition.box(tile)
+        self.identifier = OnlineIdentifier(box, self.s.input_box, self.dt, prior=self.builder.prior_for(tile),
+                                           excitation_amplitude=0.5 * self.excitation_amplitude,
+                                           min_samples=self.min_samples, max_condition=self.max_condition)
+        self.identifier_tile = tile
+
+    def _finish_refit(self, events: list) -> bool:
+        """Refit the tile just left with all its samples; True if its model changed."""
+        ident, tile = self.driving, self.driving_tile
+        self.driving = self.driving_tile = None
+        if tile not in self.builder.partition:
+            return False   # refined away meanwhile; its children inherited the model
+        res = ident.result()
+        if not res.ok or res.n_samples <= self.driving_samples_at_fit:
+            return False
+        self.builder.add_identified(tile, res.model)
+        events.append({"event": "tile_refit", "tile": tile, "samples": res.n_samples,
+                       "residual_rms": res.residual_rms, "condition": res.condition_number})
+        return True
+
+    def step(self, t_ns: int, x: np.ndarray | None, u_prev: np.ndarray | None) -> IdentificationOutput:
+        t = t_ns * 1e-9
+        events: list[dict] = []
+        rebuild = self.abstraction is None
+        due = self.goals.due(t_ns)
+        if due is not None:
+            self.pending_goal = due.goal
+        # A missing pose is either a short dropout (identifier and tile kept) or sight loss.
+        dropout = x is None and self.dropouts.missing(u_prev)
+        # 1. The previous step's sample is complete now that u_prev is known.
+        if self.driving is not None and self.last is not None and u_prev is not None:
+            self.driving.add(self.last[0], self.last[1], u_prev)
+        if self.identifier is not None and self.last is not None and u_prev is not None:
+            self.identifier.add(self.last[0], self.last[1], u_prev)
+            if self.identifier.ready():
+                res = self.identifier.result()
+                self.builder.add_identified(self.identifier_tile, res.model)
+                events.append({"event": "tile_identified", "tile": self.identifier_tile,
+                               "samples": res.n_samples, "residual_rms": res.residual_rms,
+                               "condition": res.condition_number})
+                if self.refit_while_driving and self.identifier.prior is not None:
+                    self.driving, self.driving_tile = self.identifier, self.identifier_tile
+                    self.driving_samples_at_fit = res.n_samples
+                self.identifier = None
+                rebuild = True
+        # 1b. Leaving the tile (or sight): refit it on every sample gathered there (paper §III-A).
+        if self.driving is not None and not dropout and (
+                x is None or self.builder.partition.locate(x) != self.driving_tile):
+            rebuild = self._finish_refit(events) or rebuild
+        # 1c. A goal that is due: refine toward it from this pose (paper §III-B). Without a pose it
+        # waits for the next one, so that no tile is split under a blind or dead-reckoned stretch.
+        if self.pending_goal is not None and x is not None:
+            goal, self.pending_goal = self.pending_goal, None
+            if not np.array_equal(goal, self.builder.target):
+                self._apply_goal(goal, x, events)
+                rebuild = True      # the abstraction's target tile changes even when no tile does
+        # 2. Tile entry with a pose: refine and maybe start identifying.
+        if x is not None:
+            tile = self.builder.partition.locate(x)
+            if tile != self.tile:
+                if self.builder.refine_toward_target(x):
+                    rebuild = True
+                    tile = self.builder.partition.locate(x)
+                events.append({"event": "tile_entry", "tile": tile})
+                self.tile = tile
+            if (self.identifier is not None and self.identifier_tile != tile
+                    and self.identifier.prior is not None):
+                # With a prior the drift is cancelled from the first step, so a new tile gets its own
+                # identifier; only the very first (prior-less) identification runs across tiles. The
+                # samples gathered so far are kept: a re-entry resumes them (a tile at the edge of the
+                # control authority may be left several times before its fit is ready).
+                events.append({"event": "identification_paused", "tile": self.identifier_tile,
+                               "steps": self.identifier.n_steps})
+                self.paused[self.identifier_tile] = self.identifier
+                self.identifier = None
+            if (self.identifier is None and tile in self.paused and tile not in self.builder.models
+                    and tile in self.builder.partition):
+                self.identifier, self.identifier_tile = self.paused.pop(tile), tile
+                events.append({"event": "identification_resumed", "tile": tile, "steps": self.identifier.n_steps})
+            if (self.identifier is None and tile not in self.builder.models
+                    and not self.builder.partition.is_blind(tile)):
+                self._start_identifier(tile)
+        elif not dropout:
+            self.tile = None
+        abstraction = None
+        if rebuild:
+            self.abstraction = self.builder.build(t_ns)
+            abstraction = self.abstraction
+            events.append({"event": "abstraction", "version": abstraction.version,
+                           "build_s": self.builder.stats.wall_time_s, "blind_solved": self.builder.stats.blind_solved})
+        excitation = None
+        if self.identifier is not None and x is not None:
+            excitation = self.identifier.next_input(x, t)
+        self.last = (t, None if x is None else np.asarray(x, dtype=float))
+        if self.identifier is not None and x is None and not dropout:
+            # Sight lost while identifying: drop this identifier (its samples stop here).
+            self.identifier = None
+        if x is not None:
+            self.dropouts.observed(x, self.abstraction)
+        return IdentificationOutput(abstraction, excitation, self.tile, events)

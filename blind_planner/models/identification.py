@@ -1,0 +1,506 @@
+"""Local affine identification in an observed tile (paper §III-A; DESIGN §4 "Identification").
+
+The robot sends a piecewise-constant command ``u_k`` on ``[t_k, t_k + dt)`` and its pose is measured
+at the ``t_k``. Samples ``(x, u, xdot)`` come from finite differences paired with the *midpoint*
+state (:func:`finite_difference_samples`), and a least-squares fit gives the centred model
+``xdot = A (x - x_ref) + B u + c`` (paper eq. approximateDynamics, centred as in
+:mod:`blind_planner.models.affine`) with ``x_ref`` the tile centre, so ``c`` is the drift there.
+
+Identification rule (:func:`identify_affine`). While exciting, the robot stays close to one point,
+so the state spread is small and ``A`` is barely excited. The fit therefore minimises
+
+    (1/N) sum_i ||A (x_i - x_ref) + B u_i + c - xdot_i||^2 + w_A ||A - A_0||_F^2
+
+with ``A_0`` the prior's ``A`` (a neighbour's identified model) or zero without a prior, and ``B``,
+``c`` unregularised. ``w_A`` (``prior_weight_A``, m^2) acts like adding ``w_A I`` to the sample
+covariance of the positions: the data decide ``A`` along directions in which the positions spread
+by more than ``sqrt(w_A)`` (default 0.05 m), the prior decides it elsewhere.
+
+How many samples. Without the ridge (``w_A = 0``) each output has ``n + m + 1`` unknowns, so
+``n + m + 1`` samples with affinely independent ``(x, u)`` determine the fit exactly. With the ridge
+only ``(B, c)`` must come from the data: ``m + 1`` samples with affinely independent inputs suffice
+in principle. We require one more sample than that (``m + 2``, resp. ``n + m + 2``) so that the
+residual has a degree of freedom and can flag a non-affine tile, plus a bound on the condition
+number of the column-scaled regressor.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import lsq_linear
+
+from blind_planner.errors import ShapeError
+from blind_planner.geometry.boxes import Box
+from blind_planner.models.affine import AffineModel
+
+#: Default ridge weight on A (m^2): data decide A along directions where positions spread > 5 cm.
+DEFAULT_PRIOR_WEIGHT_A = 0.05**2
+
+#: Default relative tolerance on the sampling period when pairing consecutive poses.
+DEFAULT_DT_RTOL = 0.05
+
+
+# ---------------------------------------------------------------------------------------- samples
+def finite_difference_samples(
+    times, states, inputs, dt: float | None = None, rel_tol: float = DEFAULT_DT_RTOL
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Samples ``(X (K, n), U (K, m), Xdot (K, n))`` from a sampled trajectory, ``K <= N - 1``.
+
+    ``times`` ``(N,)`` s, ``states`` ``(N, n)`` (a NaN row is a missing pose), ``inputs`` ``(N, m)``:
+    ``inputs[k]`` is the command held on ``[times[k], times[k+1])``. Row ``k`` and ``k+1`` form a
+    sample only if both poses are finite, ``u_k`` is finite and ``times[k+1] - times[k]`` is one
+    control period ``dt`` within ``rel_tol * dt`` (default 5 %: lockstep simulation is exact, real
+    time jitters; a dropped or blind pose leaves a gap of about ``2 dt`` and is skipped, because the
+    command may have changed inside it). The sample is ``xdot = (x_{k+1} - x_k) / (t_{k+1} - t_k)``
+    at the midpoint state ``(x_k + x_{k+1}) / 2`` with ``u_k``: for a piecewise-constant input the
+    difference quotient is the velocity at the midpoint to second order in ``dt``.
+    ``dt`` defaults to the median of the time differences.
+    """
+    t = np.asarray(times, dtype=float).reshape(-1)
+    Xs = np.asarray(states, dtype=float)
+    Us = np.asarray(inputs, dtype=float)
+    N = t.shape[0]
+    if Xs.ndim != 2 or Xs.shape[0] != N:
+        raise ShapeError(f"finite_difference_samples: states must have shape ({N}, n), got {Xs.shape}")
+    if Us.ndim != 2 or Us.shape[0] != N:
+        raise ShapeError(f"finite_difference_samples: inputs must have shape ({N}, m), got {Us.shape}")
+    n, m = Xs.shape[1], Us.shape[1]
+    if N < 2:
+        return np.zeros((0, n)), np.zeros((0, m)), np.zeros((0, n))
+    dts = np.diff(t)
+    if np.any(~np.isfinite(dts)) or np.any(dts <= 0):
+        raise ValueError("finite_difference_samples: times must be finite and strictly increasing")
+    if dt is None:
+        dt = float(np.median(dts))
+    if not dt > 0:
+        raise ValueError(f"finite_difference_samples: dt must be > 0, got {dt}")
+    good = (
+        (np.abs(dts - dt) <= rel_tol * dt)
+        & np.all(np.isfinite(Xs[:-1]), axis=1)
+        & np.all(np.isfinite(Xs[1:]), axis=1)
+        & np.all(np.isfinite(Us[:-1]), axis=1)
+    )
+    k = np.flatnonzero(good)
+    Xdot = (Xs[k + 1] - Xs[k]) / dts[k, None]
+    Xmid = 0.5 * (Xs[k] + Xs[k + 1])
+    return Xmid, Us[k].copy(), Xdot
+
+
+# ---------------------------------------------------------------------------------------- fitting
+@dataclass(frozen=True)
+class IdentificationResult:
+    """Outcome of one least-squares fit.
+
+    ``model`` is centred at ``x_ref``; ``residual_rms`` is ``sqrt(mean_i ||r_i||^2)`` in m/s over
+    the data (not the ridge rows); ``condition_number`` is that of the column-scaled regressor
+    actually solved (ridge rows included); ``reason`` is empty when ``ok``.
+    """
+
+    model: AffineModel
+    residual_rms: float
+    condition_number: float
+    n_samples: int
+    ok: bool
+    reason: str = ""
+    residual_rms_per_output: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    def to_dict(self) -> dict:
+        return {
+            "model": self.model.to_dict(),
+            "residual_rms": float(self.residual_rms),
+            "condition_number": float(self.condition_number) if np.isfinite(self.condition_number) else None,
+            "n_samples": int(self.n_samples),
+            "ok": bool(self.ok),
+            "reason": self.reason,
+        }
+
+
+def _check_samples(X, U, Xdot, x_ref) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    X = np.asarray(X, dtype=float)
+    U = np.asarray(U, dtype=float)
+    Xdot = np.asarray(Xdot, dtype=float)
+    if X.ndim != 2:
+        raise ShapeError(f"identify_affine: X must have shape (N, n), got {X.shape}")
+    N, n = X.shape
+    if U.ndim != 2 or U.shape[0] != N:
+        raise ShapeError(f"identify_affine: U must have shape ({N}, m), got {U.shape}")
+    if Xdot.shape != (N, n):
+        raise ShapeError(f"identify_affine: Xdot must have shape ({N}, {n}), got {Xdot.shape}")
+    x_ref = np.asarray(x_ref, dtype=float).reshape(-1)
+    if x_ref.shape != (n,):
+        raise ShapeError(f"identify_affine: x_ref must have shape ({n},), got {x_ref.shape}")
+    for name, arr in (("X", X), ("U", U), ("Xdot", Xdot), ("x_ref", x_ref)):
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"identify_affine: {name} contains non-finite values")
+    return X, U, Xdot, x_ref
+
+
+def _ridge_solve(
+    X: np.ndarray,
+    U: np.ndarray,
+    Xdot: np.ndarray,
+    x_ref: np.ndarray,
+    w_A: float,
+    A0: np.ndarray,
+    w_B: float = 0.0,
+    B0: np.ndarray | None = None,
+    w_c: float = 0.0,
+    c0: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Ridge least squares for ``(A, B, c)``; weights are per sample-mean (multiplied by N here).
+
+    Returns ``(A, B, c, condition number of the column-scaled stacked regressor)``.
+    """
+    N, n = X.shape
+    m = U.shape[1]
+    p = n + m + 1
+    Phi = np.hstack([X - x_ref, U, np.ones((N, 1))])
+    rows, rhs = [Phi], [Xdot]
+    scale = max(N, 1)
+    if w_A > 0:
+        R = np.zeros((n, p))
+        R[:, :n] = np.eye(n)
+        rows.append(np.sqrt(scale * w_A) * R)
+        rhs.append(np.sqrt(scale * w_A) * A0.T)
+    if w_B > 0:
+        R = np.zeros((m, p))
+        R[:, n : n + m] = np.eye(m)
+        rows.append(np.sqrt(scale * w_B) * R)
+        rhs.append(np.sqrt(scale * w_B) * (np.zeros((n, m)) if B0 is None else B0).T)
+    if w_c > 0:
+        R = np.zeros((1, p))
+        R[0, -1] = 1.0
+        rows.append(np.sqrt(scale * w_c) * R)
+        rhs.append(np.sqrt(scale * w_c) * (np.zeros(n) if c0 is None else c0)[None, :])
+    M = np.vstack(rows)
+    Y = np.vstack(rhs)
+    col = np.linalg.norm(M, axis=0)
+    col[col == 0] = 1.0
+    Ms = M / col
+    sv = np.linalg.svd(Ms, compute_uv=False)
+    cond = float(sv[0] / sv[-1]) if sv.size == p and sv[-1] > 0 else float("inf")
+    theta_s, *_ = np.linalg.lstsq(Ms, Y, rcond=None)
+    theta = theta_s / col[:, None]
+    return theta[:n].T, theta[n : n + m].T, theta[-1], cond
+
+
+def identify_affine(
+    X,
+    U,
+    Xdot,
+    x_ref,
+    prior: AffineModel | None = None,
+    prior_weight_A: float = DEFAULT_PRIOR_WEIGHT_A,
+    *,
+    min_samples: int | None = None,
+    max_condition: float = 1e4,
+    max_residual: float = np.inf,
+) -> IdentificationResult:
+    """Least-squares centred affine model from samples (paper §III-A; rule in the module docstring).
+
+    ``X`` ``(N, n)`` m, ``U`` ``(N, m)``, ``Xdot`` ``(N, n)`` m/s, ``x_ref`` ``(n,)``. ``A`` is ridge-
+    regularised toward ``prior.A`` (zero without a prior) with weight ``prior_weight_A`` (m^2);
+    ``B`` and ``c`` are unregularised. ``ok`` requires ``N >= min_samples`` (default ``m + 2`` with
+    the ridge, ``n + m + 2`` without), ``condition_number <= max_condition`` and
+    ``residual_rms <= max_residual``.
+    """
+    X, U, Xdot, x_ref = _check_samples(X, U, Xdot, x_ref)
+    N, n = X.shape
+    m = U.shape[1]
+    if prior is not None and (prior.n != n or prior.m != m):
+        raise ShapeError(f"identify_affine: prior has (n, m) = ({prior.n}, {prior.m}), samples have ({n}, {m})")
+    if prior_weight_A < 0:
+        raise ValueError(f"identify_affine: prior_weight_A must be >= 0, got {prior_weight_A}")
+    if min_samples is None:
+        min_samples = m + 2 if prior_weight_A > 0 else n + m + 2
+    A0 = prior.A if prior is not None else np.zeros((n, n))
+    if N == 0:
+        model = prior.recentered(x_ref) if prior is not None else AffineModel(A0, np.zeros((n, m)), np.zeros(n), x_ref)
+        return IdentificationResult(model, float("nan"), float("inf"), 0, False, "no samples", np.full(n, np.nan))
+    A, B, c, cond = _ridge_solve(X, U, Xdot, x_ref, prior_weight_A, A0)
+    model = AffineModel(A, B, c, x_ref)
+    r = model.velocity(X, U) - Xdot
+    rms = float(np.sqrt(np.mean(np.sum(r * r, axis=1))))
+    rms_out = np.sqrt(np.mean(r * r, axis=0))
+    reasons = []
+    if N < min_samples:
+        reasons.append(f"too few samples: {N} < {min_samples}")
+    if not cond <= max_condition:
+        reasons.append(f"ill-conditioned regressor: condition number {cond:.3g} > {max_condition:.3g}")
+    if not rms <= max_residual:
+        reasons.append(f"residual {rms:.3g} m/s > {max_residual:.3g} m/s")
+    return IdentificationResult(model, rms, cond, N, not reasons, "; ".join(reasons), rms_out)
+
+
+# ---------------------------------------------------------------------------------------- inputs
+def _reflect_into(base: np.ndarray, delta: np.ndarray, box: Box) -> np.ndarray:
+    """``base + delta``; a component that leaves the box is mirrored (``base - delta``), then clipped."""
+    u = base + delta
+    out = (u > box.hi) | (u < box.lo)
+    u = np.where(out, base - delta, u)
+    return np.clip(u, box.lo, box.hi)
+
+
+def excitation_offsets(m: int, k: int, amplitude: float) -> np.ndarray:
+    """``(k, m)`` deterministic offsets: ``+a e_1, -a e_1, ..., +a e_m, -a e_m``, then the 2^m sign corners
+    ``a * (±1, ..., ±1)`` in vertex bit order (bit set = minus), repeated cyclically."""
+    cycle = []
+    for j in range(m):
+        for s in (1.0, -1.0):
+            e = np.zeros(m)
+            e[j] = s * amplitude
+            cycle.append(e)
+    for j in range(2**m):
+        cycle.append(amplitude * np.array([-1.0 if (j >> d) & 1 else 1.0 for d in range(m)]))
+    cyc = np.array(cycle)
+    return cyc[np.arange(k) % len(cyc)] if k > 0 else np.zeros((0, m))
+
+
+@dataclass(frozen=True)
+class ExcitationPlan:
+    """Deterministic excitation around ``base_u`` inside ``input_box`` (see :func:`excitation_offsets`).
+
+    An offset that would leave the box is mirrored to the other side of ``base_u`` (so a base input
+    on a bound still excites), then the result is clipped to the box.
+    """
+
+    base_u: np.ndarray
+    input_box: Box
+    amplitude: float
+
+    def input(self, i: int, base_u=None) -> np.ndarray:
+        """The ``i``-th excitation input ``(m,)``, optionally around another base input."""
+        base = np.asarray(self.base_u if base_u is None else base_u, dtype=float)
+        delta = excitation_offsets(self.input_box.n, i + 1, self.amplitude)[-1]
+        return _reflect_into(base, delta, self.input_box)
+
+    def inputs(self, k: int) -> np.ndarray:
+        """The first ``k`` inputs ``(k, m)``."""
+        base = np.asarray(self.base_u, dtype=float)
+        offsets = excitation_offsets(base.size, k, self.amplitude)
+        return np.array([_reflect_into(base, d, self.input_box) for d in offsets]).reshape(k, base.size)
+
+
+def excitation_inputs(base_u, input_box: Box, k: int, amplitude: float) -> np.ndarray:
+    """``(k, m)`` deterministic excitation inputs around ``base_u`` within ``input_box``."""
+    base_u = np.asarray(base_u, dtype=float).reshape(-1)
+    if base_u.shape != (input_box.n,):
+        raise ShapeError(f"excitation_inputs: base_u must have shape ({input_box.n},), got {base_u.shape}")
+    return ExcitationPlan(base_u, input_box, float(amplitude)).inputs(int(k))
+
+
+def drift_cancelling_input(
+    model: AffineModel, x, input_box: Box, target_velocity=None, anchor=None, anchor_weight: float = 1e-9
+) -> np.ndarray:
+    """Input in ``input_box`` whose predicted ``xdot`` at ``x`` is closest to ``target_velocity`` (default 0).
+
+    Bounded least squares ``min ||B u + A (x - x_ref) + c - v||^2`` (scipy ``lsq_linear``); a tiny
+    Tikhonov term ``anchor_weight ||u - anchor||^2`` (anchor defaults to the box centre) makes the
+    answer unique when ``B`` is rank deficient.
+    """
+    x = np.asarray(x, dtype=float).reshape(-1)
+    if x.shape != (model.n,):
+        raise ShapeError(f"drift_cancelling_input: x must have shape ({model.n},), got {x.shape}")
+    if input_box.n != model.m:
+        raise ShapeError(f"drift_cancelling_input: input_box has dimension {input_box.n}, model has m={model.m}")
+    v = np.zeros(model.n) if target_velocity is None else np.asarray(target_velocity, dtype=float).reshape(-1)
+    a = input_box.center if anchor is None else np.asarray(anchor, dtype=float).reshape(-1)
+    s = np.sqrt(anchor_weight)
+    M = np.vstack([model.B, s * np.eye(model.m)])
+    rhs = np.concatenate([v - model.drift(x), s * a])
+    res = lsq_linear(M, rhs, bounds=(input_box.lo, input_box.hi), method="bvls")
+    return np.clip(res.x, input_box.lo, input_box.hi)
+
+
+# ---------------------------------------------------------------------------------------- online
+class OnlineIdentifier:
+    """Gathers samples in one tile, proposes excitation inputs, and says when the fit is usable.
+
+    Use per control step ``k`` (period ``dt``): ``u = ident.next_input(x_k)``; apply ``u``; then
+    ``ident.add(t_k, x_k, u)`` (``x_k = None`` when no pose was measured). The node creates a new
+    identifier per tile; all samples fed are used.
+
+    Input policy (why: the case-study drift of ~4.5 m/s crosses half a 1 m tile in ~0.1 s):
+
+    * A *control model* is refit every step from all samples, with ``A`` pulled to the prior's (or
+      zero), ``B`` weakly pulled to the prior's (or zero) and, with a prior, ``c`` weakly pulled to
+      the prior's drift at the tile centre. Without a prior, after one sample it predicts the drift
+      at the probed input, after ``m + 1`` affinely independent inputs it is a full crude ``(B, c)``.
+    * Every step's base input makes the control model's predicted velocity equal to a centring
+      velocity ``centering_gain * (x_ref - x)`` (speed capped at ``max_centering_speed``), by bounded
+      least squares (:func:`drift_cancelling_input`); unexplored input directions stay at the
+      previous base input.
+    * Step 0 applies the base input (the box centre without a prior) to observe the drift; steps
+      ``1..m`` add a probe ``probe_amplitude * e_j`` (one new input axis each, so ``(B, c)`` becomes
+      identifiable after ``m + 1`` samples while the known directions already cancel drift); later
+      steps add the small cyclic excitation of :func:`excitation_offsets` (``excitation_amplitude``).
+
+    Readiness: :func:`identify_affine` on all samples is ``ok`` with at least ``min_samples``
+    (default ``2 (m + 1)``: the ``m + 1`` probe samples plus as many at the centring input), condition
+    number ``<= max_condition`` and residual ``<= max_residual``.
+
+    Limit without a prior: ``(B, c)`` needs ``m + 1`` samples with affinely independent inputs, so
+    during the first ``m + 1`` steps the effect of some input direction is still unknown, and its
+    sign cannot be known (``B`` and ``B`` with that column negated explain the same data): no choice
+    of probes is guaranteed to push against the drift. In the case study (|f| ~ 4.5 m/s per axis,
+    ``dt = 0.05`` s) the last-probed axis drifts for about three steps, ~0.7 m, so from the centre
+    of a 1 m tile the robot is outside the tile when the fit is ready, and from a boundary tile it
+    can leave the workspace. With a neighbour's model as prior the drift is cancelled from step 0.
+    """
+
+    def __init__(
+        self,
+        tile: Box,
+        input_box: Box,
+        dt: float,
+        prior: AffineModel | None = None,
+        *,
+        x_ref=None,
+        prior_weight_A: float = DEFAULT_PRIOR_WEIGHT_A,
+        min_samples: int | None = None,
+        max_condition: float = 1e3,
+        max_residual: float = 0.05,
+        probe_amplitude: float = 1.0,
+        excitation_amplitude: float = 0.5,
+        centering_gain: float = 3.0,
+        max_centering_speed: float = 1.0,
+        control_prior_weight: float = 1e-3,
+        dt_rel_tol: float = DEFAULT_DT_RTOL,
+    ):
+        if not dt > 0:
+            raise ValueError(f"OnlineIdentifier: dt must be > 0, got {dt}")
+        self.tile = tile
+        self.input_box = input_box
+        self.dt = float(dt)
+        self.n, self.m = tile.n, input_box.n
+        if prior is not None and (prior.n != self.n or prior.m != self.m):
+            raise ShapeError(f"OnlineIdentifier: prior has (n, m) = ({prior.n}, {prior.m}), "
+                             f"expected ({self.n}, {self.m})")
+        self.x_ref = tile.center if x_ref is None else np.asarray(x_ref, dtype=float).reshape(-1)
+        self.prior = prior.recentered(self.x_ref) if prior is not None else None
+        self.prior_weight_A = prior_weight_A
+        self.min_samples = 2 * (self.m + 1) if min_samples is None else int(min_samples)
+        self.max_condition = max_condition
+        self.max_residual = max_residual
+        self.probe_amplitude = probe_amplitude
+        self.excitation_amplitude = excitation_amplitude
+        self.centering_gain = centering_gain
+        self.max_centering_speed = max_centering_speed
+        self.control_prior_weight = control_prior_weight
+        self.dt_rel_tol = dt_rel_tol
+        self._t: list[float] = []
+        self._x: list[np.ndarray] = []
+        self._u: list[np.ndarray] = []
+        self._base = self.input_box.center.copy()
+        self._result: IdentificationResult | None = None
+        self._result_len = -1
+
+    # ------------------------------------------------------------------ data
+    def add(self, t: float, x, u) -> None:
+        """Record the pose measured at ``t`` (``None`` if missing) and the input applied from ``t`` on."""
+        u = np.asarray(u, dtype=float).reshape(-1)
+        if u.shape != (self.m,):
+            raise ShapeError(f"OnlineIdentifier.add: u must have shape ({self.m},), got {u.shape}")
+        if x is None:
+            xv = np.full(self.n, np.nan)
+        else:
+            xv = np.asarray(x, dtype=float).reshape(-1)
+            if xv.shape != (self.n,):
+                raise ShapeError(f"OnlineIdentifier.add: x must have shape ({self.n},), got {xv.shape}")
+        if self._t and not t > self._t[-1]:
+            raise ValueError(f"OnlineIdentifier.add: time {t} does not increase (last {self._t[-1]})")
+        self._t.append(float(t))
+        self._x.append(xv)
+        self._u.append(u)
+
+    @property
+    def n_steps(self) -> int:
+        """Number of control steps fed so far."""
+        return len(self._t)
+
+    def samples(self, pending: tuple[float, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Current ``(X, U, Xdot)`` (see :func:`finite_difference_samples`).
+
+        ``pending = (t, x)`` is a pose measured after the last :meth:`add` (no input recorded yet);
+        it completes the last sample.
+        """
+        t, x, u = list(self._t), list(self._x), list(self._u)
+        if pending is not None and t:
+            t.append(pending[0])
+            x.append(pending[1])
+            u.append(np.full(self.m, np.nan))
+        if len(t) < 2:
+            return np.zeros((0, self.n)), np.zeros((0, self.m)), np.zeros((0, self.n))
+        return finite_difference_samples(np.array(t), np.array(x), np.array(u), dt=self.dt, rel_tol=self.dt_rel_tol)
+
+    # ------------------------------------------------------------------ fit
+    def result(self) -> IdentificationResult:
+        """The identification fit on every sample so far (cached until new data arrive)."""
+        if self._result is None or self._result_len != len(self._t):
+            X, U, Xdot = self.samples()
+            self._result = identify_affine(
+                X, U, Xdot, self.x_ref, self.prior, self.prior_weight_A,
+                min_samples=self.min_samples, max_condition=self.max_condition, max_residual=self.max_residual,
+            )
+            self._result_len = len(self._t)
+        return self._result
+
+    def ready(self) -> bool:
+        """True when the fit has enough samples, a small condition number and a small residual."""
+        return self.result().ok
+
+    def _control_model(self, pending=None) -> AffineModel | None:
+        X, U, Xdot = self.samples(pending)
+        if X.shape[0] == 0:
+            return self.prior
+        w = self.control_prior_weight
+        A0 = self.prior.A if self.prior is not None else np.zeros((self.n, self.n))
+        if self.prior is not None:
+            A, B, c, _ = _ridge_solve(X, U, Xdot, self.x_ref, self.prior_weight_A, A0,
+                                      w, self.prior.B, w, self.prior.c)
+        else:
+            A, B, c, _ = _ridge_solve(X, U, Xdot, self.x_ref, self.prior_weight_A, A0, w, None)
+        return AffineModel(A, B, c, self.x_ref)
+
+    # ------------------------------------------------------------------ inputs
+    def centering_velocity(self, x) -> np.ndarray:
+        """Desired velocity ``(n,)`` toward the tile centre, speed capped at ``max_centering_speed``."""
+        v = self.centering_gain * (self.x_ref - np.asarray(x, dtype=float))
+        s = float(np.linalg.norm(v))
+        if s > self.max_centering_speed:
+            v *= self.max_centering_speed / s
+        return v
+
+    def base_input(self, x, t: float | None = None) -> np.ndarray:
+        """Drift-cancelling (centring) input ``(m,)`` at pose ``x`` (measured at ``t``) under the control model."""
+        if x is None:
+            return self._base.copy()
+        x = np.asarray(x, dtype=float).reshape(-1)
+        if x.shape != (self.n,):
+            raise ShapeError(f"OnlineIdentifier: x must have shape ({self.n},), got {x.shape}")
+        pending = None
+        if self._t:
+            pending = (self._t[-1] + self.dt if t is None else float(t), x)
+        model = self._control_model(pending)
+        if model is None:
+            return self._base.copy()
+        return drift_cancelling_input(model, x, self.input_box, self.centering_velocity(x), anchor=self._base)
+
+    def next_input(self, x, t: float | None = None) -> np.ndarray:
+        """Input ``(m,)`` for the coming step, given the pose ``x`` just measured at ``t`` (or None).
+
+        Call before :meth:`add` for the same step; ``t`` defaults to one period after the last
+        :meth:`add`. The pose completes the previous step's sample for the control model.
+        """
+        self._base = self.base_input(x, t)
+        k = len(self._t)
+        if k == 0:
+            delta = np.zeros(self.m)
+        elif k <= self.m:
+            delta = np.zeros(self.m)
+            delta[k - 1] = self.probe_amplitude
+        else:
+            delta = excitation_offsets(self.m, k - self.m, self.excitation_amplitude)[-1]
+        return _reflect_into(self._base, delta, self.input_box)

@@ -1,0 +1,378 @@
+"""Stochastic transition system over tiles (paper §IV-B) and its MDP for the SSP (paper §IV-C).
+
+Planner-neutral: the input is plain dataclasses (tiles, deterministic actions of observed tiles,
+stochastic actions of blind tiles); no ROS, no JSON.
+
+* Observed tile ``v_i``: an action (facet) is deterministic, ``P(tau(v_i, a) | v_i, a) = 1``, with
+  the edge weight as cost (paper §IV-B; Remark 1: uncertain transitions are treated as
+  deterministic too).
+* Blind tile ``v_i``: an action has an intended successor ``tau(v_i, a)`` with time bound ``T`` and
+  a distribution over successors (neighbour tiles or :data:`FAILURE`, an exit through the
+  workspace boundary).
+
+Costs of a blind action (paper eq. costUnobserved and DESIGN §7.7):
+
+* ``cost_model="paper"``: intended successor ``T``; unintended ``v_j``: ``lambda * d_obs(v_j)``,
+  with ``d_obs`` the Euclidean distance between tile centres to the nearest observed tile (0 for
+  an observed ``v_j``). Flaws kept on purpose for comparison: an unintended exit into an observed
+  tile costs 0, less than the intended ``T``, and ``lambda * d_obs`` (metres) is added to seconds.
+* ``cost_model="recovery"`` (default): unintended ``v_j`` costs
+  ``T + recovery_time + lambda * d_obs(v_j)``. The exit still takes about ``T`` seconds; the agent
+  then flies the wrong open-loop schedule and must get back into sight, so ``lambda`` reads as
+  seconds of penalty per metre of distance from sight (an inverse recovery speed, s/m) and
+  ``recovery_time`` (s) is a fixed re-localisation / replanning overhead. Every term is seconds
+  and an unintended exit never costs less than the intended one.
+
+Boundary exits: :data:`FAILURE` outcomes go to one absorbing terminal state ``failure_state``,
+which is, with the target tile, a terminal of the SSP (zero cost after entry). Entering it costs
+``failure_cost`` (paper model) or ``T + failure_cost`` (recovery model). Keeping FAILURE terminal
+(instead of a trap with no proper policy) keeps every policy with a small boundary risk proper,
+so the risk is priced, never silently dropped nor turned into "no policy". ``failure_cost``
+(default 1e4 s) should dominate any route time; a state whose value approaches it is one from
+which the planner expects to fail.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Hashable, Iterable, Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from blind_planner.errors import InvalidModelError, ShapeError
+from blind_planner.planning.mdp import MDP, PROBABILITY_SUM_TOL, Choice
+from blind_planner.planning.ssp import SSPSolution, policy_evaluation, solve_ssp
+
+
+class _Failure(enum.Enum):
+    FAILURE = "FAILURE"
+
+    def __repr__(self) -> str:
+        return "FAILURE"
+
+
+FAILURE = _Failure.FAILURE
+"""Sentinel successor: an exit through the workspace boundary."""
+
+COST_MODELS = ("recovery", "paper")
+DETERMINISTIC_LABELS = ("certified", "uncertain")
+
+
+@dataclass(frozen=True)
+class TileNode:
+    """A tile: ``center`` (n,) in metres; ``blind`` if it intersects the blind region S_b."""
+
+    tile_id: Hashable
+    center: np.ndarray
+    blind: bool
+
+
+@dataclass(frozen=True)
+class DeterministicAction:
+    """Facet transition of an observed tile: cost = edge weight (s), label certified / uncertain."""
+
+    tile_id: Hashable
+    facet: int
+    successor_tile_id: Hashable
+    cost: float
+    label: str = "certified"
+
+
+@dataclass(frozen=True)
+class BlindAction:
+    """Facet transition of a blind tile.
+
+    ``time_cost`` T (s) bounds the intended transition; ``outcomes`` maps successor tile ids (or
+    :data:`FAILURE`) to probabilities summing to one, the intended tile included.
+    """
+
+    tile_id: Hashable
+    facet: int
+    intended_tile_id: Hashable
+    time_cost: float
+    outcomes: Mapping[Hashable, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class NominalSequence:
+    """Nominal route from an observed tile through blind tiles (paper §IV-C).
+
+    ``tiles`` = (v_0, ..., v_K), ``facets`` = (a_0, ..., a_{K-1}) and ``choices`` (MDP choice
+    indices) of the steps. ``stop_reason``: ``"observed"`` (v_K is the first observed tile),
+    ``"goal"`` (v_K is the target tile), ``"cycle"`` (the next intended tile was already visited;
+    not appended), ``"max_length"`` or ``"no_action"`` (the policy has no action at the last tile).
+    """
+
+    tiles: tuple
+    facets: tuple
+    choices: tuple
+    stop_reason: str
+    blind_tiles: tuple = ()
+    """The blind tiles among v_1 .. v_K, in order."""
+
+    @property
+    def ok(self) -> bool:
+        """True if the sequence ends in sight or at the target, so it can be scheduled."""
+        return self.stop_reason in ("observed", "goal")
+
+
+class TransitionSystem:
+    """The MDP over tiles plus the maps between tiles, states and choices.
+
+    States: one per tile in input order, then ``failure_state`` (tile id :data:`FAILURE`).
+    MDP action labels are ``(tile_id, facet, intended successor tile id)``: a facet facing several
+    smaller neighbours may carry one action per neighbour, so (tile, facet) alone is not unique.
+    Per choice: ``choice_tile``, ``choice_facet``, ``choice_label`` ("certified", "uncertain" or
+    "blind") and ``intended_state`` (state index of tau(v_i, a)). ``d_obs`` (S,) in metres.
+    """
+
+    def __init__(
+        self,
+        mdp: MDP,
+        goal_state: int,
+        failure_state: int,
+        tile_ids: tuple,
+        blind: np.ndarray,
+        d_obs: np.ndarray,
+        choice_meta: Mapping[tuple, tuple[str, int]],
+        params: dict,
+    ):
+        self.mdp: MDP = mdp
+        self.goal_state: int = goal_state
+        self.failure_state: int = failure_state
+        self.tile_ids: tuple = tile_ids
+        self.state_of: dict = {t: i for i, t in enumerate(tile_ids)}
+        self.blind: np.ndarray = blind
+        self.d_obs: np.ndarray = d_obs
+        self.choice_tile: tuple = tuple(mdp.actions[k][0] for k in range(mdp.n_choices))
+        self.choice_facet: tuple = tuple(mdp.actions[k][1] for k in range(mdp.n_choices))
+        self.choice_label: tuple = tuple(choice_meta[a][0] for a in mdp.actions)
+        self.intended_state: np.ndarray = np.array([choice_meta[a][1] for a in mdp.actions], dtype=np.int64)
+        self.params: dict = params
+
+    @property
+    def terminal_states(self) -> tuple[int, int]:
+        """SSP terminals: (target tile, failure state)."""
+        return (self.goal_state, self.failure_state)
+
+    def solve(self, **kwargs) -> SSPSolution:
+        """:func:`blind_planner.planning.ssp.solve_ssp` with the terminals of this system."""
+        return solve_ssp(self.mdp, self.terminal_states, **kwargs)
+
+    def action_of(self, policy: SSPSolution | np.ndarray, tile_id: Hashable) -> tuple | None:
+        """Action label (tile_id, facet, intended successor tile id) chosen at ``tile_id``, or None."""
+        c = int(_policy_array(policy)[self.state_of[tile_id]])
+        return None if c < 0 else self.mdp.actions[c]
+
+    def success_probability(self, policy: SSPSolution | np.ndarray) -> np.ndarray:
+        """(S,) probability of reaching the target tile (not FAILURE) under ``policy``.
+
+        NaN where the policy does not reach a terminal (target or FAILURE) almost surely.
+        """
+        pol = _policy_array(policy)
+        S = self.mdp.n_states
+        # P(reach goal) = expected cost of the same chain with cost 1 on entering the goal, 0 elsewhere
+        P = self.mdp.transition_matrix
+        unit = MDP.from_arrays(
+            S,
+            self.mdp.choice_state,
+            P.indptr,
+            P.indices,
+            P.data,
+            (P.indices == self.goal_state).astype(float),
+        )
+        p = policy_evaluation(unit, pol, self.terminal_states)
+        p[self.goal_state] = 1.0
+        return np.where(np.isfinite(p), p, np.nan)
+
+    def nominal_blind_sequence(
+        self, policy: SSPSolution | np.ndarray, start_tile: Hashable, *, max_length: int | None = None
+    ) -> NominalSequence:
+        """Follow the policy's intended successors from ``start_tile`` (paper §IV-C).
+
+        ``a_k = pi(v_k)``, ``v_{k+1} = tau(v_k, a_k)``, until the first observed tile (or the
+        target). ``start_tile`` is normally the last observed tile; a blind start is followed the
+        same way. ``max_length`` caps the number of steps (default: number of blind tiles + 1,
+        the longest cycle-free route); a revisited tile stops with ``"cycle"``.
+        """
+        pol = _policy_array(policy)
+        if start_tile not in self.state_of or start_tile is FAILURE:
+            raise InvalidModelError(f"start tile {start_tile!r} is not a tile of this transition system")
+        limit = int(self.blind.sum()) + 1 if max_length is None else int(max_length)
+        s = self.state_of[start_tile]
+        tiles, facets, choices, visited = [start_tile], [], [], {s}
+        reason = "goal" if s == self.goal_state else ""
+        while not reason:
+            c = int(pol[s])
+            if c < 0:
+                reason = "no_action"
+                break
+            if len(facets) >= limit:
+                reason = "max_length"
+                break
+            nxt = int(self.intended_state[c])
+            if nxt in visited:
+                reason = "cycle"
+                break
+            facets.append(self.choice_facet[c])
+            choices.append(c)
+            tiles.append(self.tile_ids[nxt])
+            if nxt == self.goal_state:
+                reason = "goal"
+            elif not self.blind[nxt]:
+                reason = "observed"
+            visited.add(nxt)
+            s = nxt
+        crossed = tuple(t for t in tiles[1:] if self.blind[self.state_of[t]])
+        return NominalSequence(tuple(tiles), tuple(facets), tuple(choices), reason, crossed)
+
+
+def _policy_array(policy: SSPSolution | np.ndarray) -> np.ndarray:
+    return np.asarray(policy.policy if isinstance(policy, SSPSolution) else policy, dtype=np.int64)
+
+
+def _nonneg(value: float, what: str) -> float:
+    v = float(value)
+    if not math.isfinite(v) or v < 0:
+        raise InvalidModelError(f"{what} must be finite and >= 0, got {value!r}")
+    return v
+
+
+def build_transition_system(
+    tiles: Iterable[TileNode],
+    deterministic_actions: Iterable[DeterministicAction],
+    blind_actions: Iterable[BlindAction],
+    target_tile_id: Hashable,
+    *,
+    lam: float,
+    cost_model: str = "recovery",
+    failure_cost: float = 1.0e4,
+    recovery_time: float = 0.0,
+) -> TransitionSystem:
+    """Build the stochastic transition system T = (V, A, P, c, v_0) as an MDP (paper §IV-B).
+
+    ``lam`` is the paper's lambda (>= 0; s/m in the recovery model). ``cost_model`` "recovery"
+    (default) or "paper" (see the module docstring); ``failure_cost`` (s) prices a boundary exit;
+    ``recovery_time`` (s) is the fixed overhead of an unintended exit (recovery model only).
+    Raises :class:`InvalidModelError` / :class:`ShapeError` naming the tile and facet at fault.
+    """
+    if cost_model not in COST_MODELS:
+        raise InvalidModelError(f"cost_model {cost_model!r} is not one of {COST_MODELS}")
+    lam = _nonneg(lam, "lam (lambda)")
+    failure_cost = _nonneg(failure_cost, "failure_cost")
+    recovery_time = _nonneg(recovery_time, "recovery_time")
+    tiles = list(tiles)
+    if not tiles:
+        raise InvalidModelError("no tiles given")
+    tile_ids = [t.tile_id for t in tiles]
+    state_of: dict = {}
+    for i, t in enumerate(tiles):
+        if t.tile_id is FAILURE:
+            raise InvalidModelError("FAILURE is reserved and cannot be a tile id")
+        if t.tile_id in state_of:
+            raise InvalidModelError(f"tile {t.tile_id!r} is given twice")
+        state_of[t.tile_id] = i
+    centers = [np.asarray(t.center, dtype=float) for t in tiles]
+    n = centers[0].shape
+    for t, c in zip(tiles, centers):
+        if c.ndim != 1 or c.shape != n:
+            raise ShapeError(f"tile {t.tile_id!r}: center has shape {c.shape}, expected {n} like the first tile")
+        if not np.all(np.isfinite(c)):
+            raise InvalidModelError(f"tile {t.tile_id!r}: center {c.tolist()} is not finite")
+    centers = np.stack(centers)
+    blind = np.array([bool(t.blind) for t in tiles] + [False])
+    if target_tile_id not in state_of:
+        raise InvalidModelError(f"target tile {target_tile_id!r} is not among the tiles")
+    S = len(tiles) + 1
+    fail_state = S - 1
+
+    # d_obs: distance between tile centres to the nearest observed tile (0 for observed tiles)
+    d_obs = np.zeros(S)
+    observed = ~blind[:-1]
+    if observed.any():
+        d_obs[:-1][~observed] = cKDTree(centers[observed]).query(centers[~observed])[0]
+    else:
+        d_obs[:-1] = np.inf
+
+    choices: list[Choice] = []
+    meta: dict = {}
+
+    def key_of(tile_id, facet, successor):
+        k = (tile_id, facet, successor)
+        if k in meta:
+            raise InvalidModelError(f"tile {tile_id!r}, facet {facet!r}: more than one action to tile {successor!r}")
+        return k
+
+    def tile_state(tile_id, what):
+        if tile_id not in state_of:
+            raise InvalidModelError(f"{what}: unknown tile {tile_id!r}")
+        return state_of[tile_id]
+
+    for a in deterministic_actions:
+        where = f"tile {a.tile_id!r}, facet {a.facet!r}"
+        s = tile_state(a.tile_id, where)
+        if blind[s]:
+            raise InvalidModelError(f"{where}: the tile is blind, its actions must be BlindAction")
+        if a.label not in DETERMINISTIC_LABELS:
+            raise InvalidModelError(f"{where}: label {a.label!r} is not one of {DETERMINISTIC_LABELS}")
+        if a.successor_tile_id is FAILURE:
+            raise InvalidModelError(f"{where}: a deterministic action cannot lead to FAILURE")
+        j = tile_state(a.successor_tile_id, f"{where} successor")
+        cost = _nonneg(a.cost, f"{where}: cost")
+        k = key_of(a.tile_id, a.facet, a.successor_tile_id)
+        meta[k] = (a.label, j)
+        choices.append(Choice(s, k, [j], [1.0], cost))
+
+    for a in blind_actions:
+        where = f"tile {a.tile_id!r}, facet {a.facet!r}"
+        s = tile_state(a.tile_id, where)
+        if not blind[s]:
+            raise InvalidModelError(f"{where}: the tile is observed, its actions must be DeterministicAction")
+        if a.intended_tile_id is FAILURE:
+            raise InvalidModelError(f"{where}: the intended successor cannot be FAILURE")
+        intended = tile_state(a.intended_tile_id, f"{where} intended successor")
+        if a.intended_tile_id not in a.outcomes:
+            raise InvalidModelError(f"{where}: outcomes do not contain the intended tile {a.intended_tile_id!r}")
+        T = _nonneg(a.time_cost, f"{where}: time_cost")
+        succ, prob, cost = [], [], []
+        for tid, p in a.outcomes.items():
+            j = fail_state if tid is FAILURE else tile_state(tid, f"{where} outcome")
+            p = float(p)
+            if not math.isfinite(p) or p < 0:
+                raise InvalidModelError(f"{where}: probability of outcome {tid!r} is {p!r}")
+            if tid is FAILURE:
+                c = failure_cost if cost_model == "paper" else T + failure_cost
+            elif j == intended:
+                c = T  # paper eq. costUnobserved, first case
+            elif p == 0.0:
+                c = 0.0  # dropped by the MDP; no d_obs needed
+            else:
+                if not math.isfinite(d_obs[j]):
+                    raise InvalidModelError(f"{where}: no observed tile exists, d_obs({tid!r}) is undefined")
+                extra = lam * d_obs[j]  # paper eq. costUnobserved, second case
+                c = extra if cost_model == "paper" else T + recovery_time + extra
+            succ.append(j)
+            prob.append(p)
+            cost.append(c)
+        total = sum(prob)
+        if abs(total - 1.0) > PROBABILITY_SUM_TOL:
+            raise InvalidModelError(f"{where}: outcome probabilities sum to {total!r}, must be 1")
+        k = key_of(a.tile_id, a.facet, a.intended_tile_id)
+        meta[k] = ("blind", intended)
+        choices.append(Choice(s, k, succ, prob, cost))
+
+    mdp = MDP.from_choices(S, choices)
+    blind.setflags(write=False)
+    d_obs.setflags(write=False)
+    params = {
+        "lam": lam,
+        "cost_model": cost_model,
+        "failure_cost": failure_cost,
+        "recovery_time": recovery_time,
+    }
+    return TransitionSystem(
+        mdp, state_of[target_tile_id], fail_state, tuple(tile_ids) + (FAILURE,), blind, d_obs, meta, params
+    )

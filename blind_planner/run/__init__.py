@@ -1,0 +1,7 @@
+"""Running the system: the orchestrator and its processes, the run monitor and the rclpy-free run
+bookkeeping (``tracker``), recording, progress, the in-process loop, run results, ROS environment
+isolation and the topic inspector.
+
+May import rclpy (``orchestrator``, ``monitor``, ``topics_cli``); ``in_process``, ``tracker``,
+``recording``, ``results``, ``progress``, ``ros_env`` and ``processes`` do not.
+"""

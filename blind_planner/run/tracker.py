@@ -1,0 +1,310 @@
+"""One closed-loop run's bookkeeping, free of ROS: how it ended, its trajectory, events and metrics.
+
+:class:`RunTracker` is fed decoded per-step data (true pose, applied command, gate tick,
+controller state) and the nodes' status payloads; it decides the outcome (success, a failure
+event, the sim-time limit), writes trajectory.csv and events.jsonl as it goes, and assembles
+metrics.json. The ROS run's monitor (:mod:`blind_planner.run.monitor`) and the in-process loop
+(:mod:`blind_planner.run.in_process`) both feed one, so both kinds of run report the same metrics.
+
+Determinism: per-step data is keyed by its stamp and taken in stamp order per stream (repeats of
+a stamp, from the simulator's resend, are ignored); once the outcome is decided at stamp
+``t_end`` nothing later than ``t_end`` enters the trajectory or the metrics, so a lockstep run's
+trajectory.csv and its step-derived metrics are a function of its scenario (wall-clock fields,
+message counts and the nodes' last status payloads are not).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from blind_planner.run.recording import EventLog, TrajectoryWriter, dedupe_consecutive
+from blind_planner.run.results import RunResult
+from blind_planner.scenario.config import Scenario
+
+METRICS_SCHEMA_VERSION = 1
+#: Status ``event`` values that end a run, and how.
+FAILURE_EVENTS = {
+    "left_workspace": RunResult.FAILED_LEFT_WORKSPACE,
+    "no_policy": RunResult.FAILED_NO_POLICY,
+    "blind_too_long": RunResult.FAILED_BLIND_TOO_LONG,
+    "max_sim_time": RunResult.TIMEOUT,
+}
+
+
+class RunTracker:
+    """ROS-free bookkeeping of one run: outcome, trajectory rows, events and metrics."""
+
+    def __init__(self, scenario: Scenario, out_dir: str | Path | None, lag_steps: int | None = None):
+        """``out_dir`` None: nothing is written (the in-process loop's metrics without a run folder)."""
+        self.scenario = scenario
+        self.out_dir = None if out_dir is None else Path(out_dir)
+        if self.out_dir is not None:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.n, self.m = scenario.n, scenario.m
+        #: (first step stamp, goal) in stamp order: success and final error follow the planner's goals
+        self._goals: list[tuple[int, np.ndarray]] = [(0, scenario.target)]
+        self.tolerance = float(scenario["target_tolerance"])
+        self.blind_boxes = scenario.blind_regions
+        self.dt_ns = scenario.period_ns
+        self.max_ns = scenario.max_sim_time_ns
+        self.events = EventLog(None if out_dir is None else self.out_dir / "events.jsonl")
+        kw = {} if lag_steps is None else {"lag_steps": lag_steps}
+        self.trajectory = TrajectoryWriter(None if out_dir is None else self.out_dir / "trajectory.csv",
+                                           self.n, self.m, **kw)
+        self.result: RunResult | None = None
+        self.failure_reason: str | None = None
+        self.end_stamp: int | None = None
+        self.first_stamp: int | None = None
+        self.last_pose: tuple[int, np.ndarray] | None = None
+        self.success_stamp: int | None = None
+        self.sim_now: int | None = None
+        self._ticks: dict[int, bool] = {}
+        self._last_tick: int | None = None
+        self._last_observed: bool | None = None
+        self._sight_lost_at: int | None = None
+        self._last_ctrl: int | None = None
+        self._tile: Any = None
+        self._mode: Any = None
+        self._tile_blind: bool | None = None
+        self._have_ctrl = False
+        self.tiles_visited: list[Any] = []
+        self.blind_tiles_entered = 0
+        self._in_blind_box = False
+        self.blind_box_entries = 0
+        self.replans = 0
+        self.identified_tiles = 0
+        self.dropouts = 0
+        self.unintended_transitions = 0
+        self.status_errors = 0
+        self.rejected_messages = 0
+        self.node_status: dict[str, dict] = {}
+        self._last_status_payload: dict[str, dict] = {}
+        self._pose_stamps = 0
+
+    # -- outcome ----------------------------------------------------------------------------
+
+    @property
+    def ended(self) -> bool:
+        return self.result is not None
+
+    def _beyond_end(self, stamp: int) -> bool:
+        return self.end_stamp is not None and stamp > self.end_stamp
+
+    def end(self, result: RunResult, reason: str | None = None, stamp: int | None = None) -> bool:
+        """Decide the outcome (first call wins); ``stamp`` defaults to the latest true pose's stamp."""
+        if self.result is not None:
+            return False
+        self.result = result
+        self.failure_reason = None if result.success else (reason or result.value)
+        if stamp is None and self.last_pose is not None:
+            stamp = self.last_pose[0]
+        self.end_stamp = stamp
+        self.trajectory.set_end(stamp)
+        self.events.emit("run_end_decided", stamp, result=result.value, reason=self.failure_reason)
+        return True
+
+    # -- per-step streams -------------------------------------------------------------------
+
+    def target_at(self, stamp: int) -> np.ndarray:
+        """The goal in effect at step ``stamp`` (the scenario's target until an accepted goal holds)."""
+        goal = self._goals[0][1]
+        for first, g in self._goals:
+            if first <= stamp:
+                goal = g
+        return goal
+
+    def on_clock(self, stamp: int) -> None:
+        """Latest sim time seen (/clock or a pose): the time of events that carry no stamp."""
+        if self.sim_now is None or stamp > self.sim_now:
+            self.sim_now = stamp
+
+    def on_pose(self, stamp: int, x: np.ndarray) -> None:
+        """True state at ``stamp`` (ground_truth/pose): success and sim-time limit are decided here."""
+        if (self.last_pose is not None and stamp <= self.last_pose[0]) or self._beyond_end(stamp):
+            return
+        x = np.asarray(x, dtype=float)
+        self.on_clock(stamp)
+        if self.first_stamp is None:
+            self.first_stamp = stamp
+        self.last_pose = (stamp, x)
+        self._pose_stamps += 1
+        self.trajectory.add(stamp, "x", x)
+        inside = any(b.contains(x) for b in self.blind_boxes)
+        if inside and not self._in_blind_box:
+            self.blind_box_entries += 1
+        self._in_blind_box = inside
+        if self.ended:
+            return
+        if float(np.linalg.norm(x - self.target_at(stamp))) <= self.tolerance:
+            self.success_stamp = stamp
+            self.events.emit("target_reached", stamp, position=x.tolist())
+            self.end(RunResult.SUCCEEDED, stamp=stamp)
+        elif stamp >= self.max_ns:
+            self.end(RunResult.TIMEOUT, f"sim time reached sim.max_sim_time = {self.max_ns / 1e9:g} s", stamp)
+
+    def on_cmd(self, stamp: int, u: np.ndarray) -> None:
+        """Command the simulator applied over [stamp, stamp + dt)."""
+        if not self._beyond_end(stamp):
+            self.trajectory.add(stamp, "u", np.asarray(u, dtype=float))
+
+    def on_tick(self, stamp: int, observed: bool, dropped: bool = False) -> None:
+        """Gate tick: whether the pose of step ``stamp`` was measured."""
+        if self._beyond_end(stamp) or (self._last_tick is not None and stamp <= self._last_tick):
+            return
+        self._last_tick = stamp
+        self._ticks[stamp] = bool(observed)
+        self.trajectory.add(stamp, "observed", bool(observed))
+        if not observed and self._last_observed is not False:
+            self._sight_lost_at = stamp
+            self.events.emit("sight_lost", stamp, dropped=bool(dropped))
+        elif observed and self._last_observed is False:
+            lost = self._sight_lost_at
+            self.events.emit("sight_regained", stamp, blind_for_s=None if lost is None else (stamp - lost) / 1e9)
+        self._last_observed = bool(observed)
+
+    def on_controller_state(self, stamp: int, tile: Any, mode: Any, tile_blind: bool | None) -> None:
+        """Controller's per-step state: tile entries (blind ones counted) and mode changes."""
+        if self._beyond_end(stamp) or (self._last_ctrl is not None and stamp <= self._last_ctrl):
+            return
+        self._last_ctrl = stamp
+        self.trajectory.add(stamp, "ctrl", (tile, mode))
+        first = not self._have_ctrl
+        self._have_ctrl = True
+        if tile is not None and (first or tile != self._tile):
+            self.tiles_visited.append(tile)
+            if tile_blind:
+                self.blind_tiles_entered += 1
+            self.events.emit("tile_entered", stamp, tile=tile, blind=bool(tile_blind),
+                             previous=None if first else self._tile)
+        if mode is not None and (first or mode != self._mode):
+            self.events.emit("mode_changed", stamp, mode=mode, previous=None if first else self._mode)
+        self._tile, self._mode, self._tile_blind = tile, mode, tile_blind
+
+    # -- status -----------------------------------------------------------------------------
+
+    def on_status(self, data: dict) -> None:
+        """A node's status payload: counted events, error lines, and run-ending failure events.
+
+        A payload identical to the node's previous one is a re-send and counts once.
+        """
+        node = str(data.get("node", "?"))
+        self.node_status[node] = data
+        if self._last_status_payload.get(node) == data:
+            return
+        self._last_status_payload[node] = data
+        stamp = data.get("stamp_ns")
+        stamp = stamp if isinstance(stamp, int) and not isinstance(stamp, bool) else self.sim_now
+        if stamp is not None and self._beyond_end(stamp):
+            return
+        event = data.get("event")
+        message = str(data.get("message", ""))
+        extra = {k: v for k, v in data.items() if k not in ("node", "event", "message", "level", "stamp_ns")}
+        if event == "goal_accepted":
+            try:
+                goal = np.asarray(data.get("goal", []), dtype=float)
+            except (TypeError, ValueError):
+                goal = np.zeros(0)
+            if goal.shape == self.scenario.target.shape and np.all(np.isfinite(goal)):
+                first = stamp or 0
+                changes = not np.array_equal(goal, self.target_at(first))
+                self._goals.append((first, goal))
+                self._goals.sort(key=lambda e: e[0])   # stable: of two goals for one step the later wins
+                if changes:   # re-confirming the goal in effect (the target at start-up) is not an event
+                    self.events.emit("goal_accepted", stamp, node=node, goal=goal.tolist())
+        elif event == "goal_applied":
+            self.events.emit("goal_applied", stamp, node=node, goal=data.get("goal"), refined=data.get("refined"))
+        if event == "replanned":
+            self.replans += 1
+            self.events.emit("replanned", stamp, node=node, message=message, **extra)
+        elif event == "tile_identified":
+            self.identified_tiles += 1
+        elif event in ("dropout", "dropout_recovered"):   # short pose gaps bridged by dead reckoning
+            self.dropouts += event == "dropout"
+            self.events.emit(event, stamp, node=node, **extra)
+        elif event == "unintended_transition":
+            self.unintended_transitions += 1
+            self.events.emit("unintended_transition", stamp, node=node, message=message, **extra)
+        if data.get("level") == "error":
+            self.status_errors += 1
+            self.events.emit("status_error", stamp, node=node, message=message, status_event=event)
+        if event in FAILURE_EVENTS and not self.ended:
+            self.end(FAILURE_EVENTS[event], f"{node}: {message or event}", stamp)
+
+    def note_rejected(self, topic: str, reason: str) -> None:
+        """Count a message that failed to decode; the first 20 are logged as events."""
+        self.rejected_messages += 1
+        if self.rejected_messages <= 20:
+            self.events.emit("message_rejected", self.sim_now, topic=topic, reason=reason)
+
+    # -- results ----------------------------------------------------------------------------
+
+    def first_step_seen(self, need_tick: bool) -> bool:
+        """True once the first true pose (and, with ``need_tick``, its gate tick) has arrived."""
+        return self.first_stamp is not None and (not need_tick or self.first_stamp in self._ticks)
+
+    def rows_ready(self) -> bool:
+        """True when every trajectory row up to the end stamp has all its inputs."""
+        return self.trajectory.pending_complete()
+
+    def progress(self) -> dict:
+        """Snapshot for the progress line."""
+        return {"sim_time_s": None if self.sim_now is None else self.sim_now / 1e9, "tile": self._tile,
+                "mode": self._mode, "blind": self._last_observed is False}
+
+    def metrics(self, **extra: Any) -> dict:
+        """metrics.json content (``extra`` adds orchestrator facts: wall time, exit codes...)."""
+        end = self.end_stamp
+        blind_steps = sum(1 for s, obs in self._ticks.items() if not obs and (end is None or s <= end))
+        last = self.last_pose
+        traversal = None
+        if self.success_stamp is not None and self.first_stamp is not None:
+            traversal = (self.success_stamp - self.first_stamp) / 1e9
+        sim_elapsed = None
+        if last is not None and self.first_stamp is not None:
+            sim_elapsed = (last[0] - self.first_stamp) / 1e9
+        result = self.result or RunResult.INTERRUPTED
+        out = {
+            "schema_version": METRICS_SCHEMA_VERSION,
+            "success": result.success,
+            "result": result.value,
+            "failure_reason": None if result.success else (self.failure_reason or result.value),
+            "traversal_time_s": traversal,
+            "blind_time_s": blind_steps * self.dt_ns / 1e9,
+            "blind_steps": blind_steps,
+            "blind_tiles_entered": self.blind_tiles_entered if self._have_ctrl else self.blind_box_entries,
+            "blind_tiles_entered_source": "controller_state" if self._have_ctrl else "ground_truth",
+            "blind_region_entries": self.blind_box_entries,
+            "tiles_visited": dedupe_consecutive(self.tiles_visited),
+            "replans": self.replans,
+            "identified_tiles": self.identified_tiles,
+            "dropouts": self.dropouts,
+            "unintended_transitions": self.unintended_transitions,
+            "status_errors": self.status_errors,
+            "rejected_messages": self.rejected_messages,
+            "final_error_m": None if last is None else float(np.linalg.norm(last[1] - self.target_at(last[0]))),
+            "final_position": None if last is None else last[1].tolist(),
+            "sim_time_s": None if last is None else last[0] / 1e9,
+            "sim_elapsed_s": sim_elapsed,
+            "steps": self._pose_stamps,
+            "trajectory_rows": self.trajectory.rows_written,
+            "node_status": self.node_status,
+            "scenario": self.scenario.data,
+        }
+        out.update(extra)
+        wall = out.get("wall_time_s")
+        if "real_time_factor" not in out:
+            out["real_time_factor"] = (sim_elapsed / wall) if (sim_elapsed is not None and wall) else None
+        return out
+
+    def close(self, **extra: Any) -> dict:
+        """Flush trajectory rows, log the run end, and return the metrics (the caller writes them)."""
+        if self.result is None:
+            self.end(RunResult.INTERRUPTED, "the run was stopped before it ended")
+        self.trajectory.close()
+        metrics = self.metrics(**extra)
+        self.events.emit("run_end", self.end_stamp, result=metrics["result"], reason=metrics["failure_reason"])
+        self.events.close()
+        return metrics

@@ -1,0 +1,440 @@
+"""Scenario files: schema, defaults, validation, overrides, and the per-node parameter files.
+
+One YAML scenario holds everything a run needs (see ``config/case_study.yaml``). Loading fills in
+defaults, checks every key against the schema below and reports *all* problems at once, each with
+its dotted key path and the reason, before any process starts. ``--set key.path=value`` overrides
+are applied to the raw mapping before validation, so they are checked the same way.
+
+ROS parameter files for the nodes are derived from the resolved scenario by
+:func:`node_parameter_files`: each node gets ``/**: ros__parameters:`` with ``use_sim_time``, the
+path of the resolved scenario and its own flat parameters.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from blind_planner.errors import ConfigError
+from blind_planner.geometry.boxes import Box
+from blind_planner.scenario.goals import goal_problem
+
+SCHEMA_VERSION = 1
+
+#: Defaults for every optional key; a key absent here and from REQUIRED is unknown.
+DEFAULTS: dict[str, Any] = {
+    "name": "scenario",
+    "dynamics": "case_study",
+    "lipschitz": {"L_df": 0.045, "L_g": 0.03},
+    "blind_regions": [],
+    # Goal changes during the run: [{at_s: sim time, goal: [x1..xn]}]; each holds from the first step
+    # at or after at_s (published on goal_pose stamped at_s; blind_planner.scenario.goals).
+    "goal_changes": [],
+    "target_tolerance": 0.2,
+    "partition": {"coarse_size": 4.0, "h_min": 1.0},
+    "exploration": {"C_u": 8.0, "beta_u": 0.4, "p_prior": 0.5},
+    "risk": {
+        "lambda": 1.0,
+        "estimator": "rollout",      # rollout (ours) | paper (volume ratio, eq. p_k)
+        "cost_model": "recovery",    # recovery (ours) | paper (eq. costUnobserved)
+        "schedule": "robust",        # robust (ours) | paper (eq. openLoopcontroller)
+        "n_samples": 10000,
+        "failure_cost": 1000.0,
+        "seed": 0,
+    },
+    "reachability": {"exit_margin": 0.05, "side_margin": 0.05, "bounds_reference": "intersection"},
+    "identification": {"min_samples": 6, "excitation_amplitude": 1.0, "max_condition": 1.0e3,
+                       "refit_while_driving": False},
+    # max_dropout_steps: consecutive missing poses in observed tiles bridged by dead reckoning
+    # (blind_planner.cores.dead_reckoning); 0 = every missing pose is sight loss.
+    "control": {"rate_hz": 20.0, "blind_watchdog_s": 30.0, "max_dropout_steps": 0},
+    "sim": {
+        "lockstep": True,
+        "real_time_factor": 0.0,
+        "seed": 0,
+        "max_sim_time": 2000.0,
+        "tracking": "kinematic",     # kinematic | dynamic
+        "command_timeout_s": 0.5,
+        "altitude": 1.0,
+        "gui": False,
+    },
+    "gate": {"noise_std": 0.0, "drop_probability": 0.0, "seed": 0},
+}
+
+REQUIRED = ("workspace", "input_bounds", "start", "target")
+#: goal_pose's history depth (nodes.common.GOAL_DEPTH) minus the target.
+MAX_GOAL_CHANGES = 63
+
+_ENUMS = {
+    "risk.estimator": ("rollout", "paper"),
+    "risk.cost_model": ("recovery", "paper"),
+    "risk.schedule": ("robust", "paper"),
+    "reachability.bounds_reference": ("intersection", "nearest"),
+    "sim.tracking": ("kinematic", "dynamic"),
+}
+_POSITIVE = ("target_tolerance", "partition.coarse_size", "partition.h_min", "exploration.C_u",
+             "exploration.beta_u", "control.rate_hz", "control.blind_watchdog_s", "sim.max_sim_time",
+             "sim.command_timeout_s", "sim.altitude", "risk.failure_cost", "identification.excitation_amplitude",
+             "identification.max_condition")
+_NON_NEGATIVE = ("lipschitz.L_df", "lipschitz.L_g", "risk.lambda", "sim.real_time_factor", "gate.noise_std",
+                 "reachability.exit_margin", "reachability.side_margin")
+_INTEGERS = ("risk.n_samples", "risk.seed", "sim.seed", "gate.seed", "identification.min_samples",
+             "control.max_dropout_steps")
+_AT_LEAST = {"identification.min_samples": 3}
+_BOOLS = ("sim.lockstep", "sim.gui", "identification.refit_while_driving")
+
+
+class ScenarioError(ConfigError):
+    """One or more scenario problems; ``problems`` lists ``(key_path, reason)``."""
+
+    def __init__(self, problems: list[tuple[str, str]], source: str = ""):
+        self.problems = problems
+        where = f" in {source}" if source else ""
+        lines = [f"invalid scenario{where}:"] + [f"  {k or '<root>'}: {r}" for k, r in problems]
+        ConfigError.__init__(self, problems[0][0] if problems else "", "\n".join(lines))
+        self.args = ("\n".join(lines),)
+
+    def __str__(self) -> str:
+        return self.args[0]
+
+
+def _get(d: dict, path: str) -> Any:
+    cur: Any = d
+    for part in path.split("."):
+        cur = cur[part]
+    return cur
+
+
+def _merge_defaults(raw: dict, defaults: dict, prefix: str, problems: list) -> dict:
+    out: dict = {}
+    for key, value in raw.items():
+        path = f"{prefix}{key}"
+        if key not in defaults and not (prefix == "" and key in REQUIRED):
+            known = sorted(list(defaults) + (list(REQUIRED) if not prefix else []))
+            problems.append((path, f"unknown key (known: {known})"))
+            continue
+        if key in defaults and isinstance(defaults[key], dict):
+            if not isinstance(value, dict):
+                problems.append((path, f"expected a mapping, got {type(value).__name__}"))
+                continue
+            out[key] = _merge_defaults(value, defaults[key], f"{path}.", problems)
+        else:
+            out[key] = value
+    for key, value in defaults.items():
+        if key not in out and f"{prefix}{key}" not in {p for p, _ in problems}:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(float(v))
+
+
+def _check_box(value: Any, path: str, problems: list, n: int | None = None) -> np.ndarray | None:
+    if not isinstance(value, list) or not value or not all(isinstance(r, list) and len(r) == 2 for r in value):
+        problems.append((path, "expected a box: a list of [lo, hi] pairs, one per dimension"))
+        return None
+    if not all(_is_number(v) for r in value for v in r):
+        problems.append((path, "box bounds must be finite numbers"))
+        return None
+    arr = np.asarray(value, dtype=float)
+    if n is not None and arr.shape[0] != n:
+        problems.append((path, f"wrong shape: expected {n} [lo, hi] pairs (state dimension {n}), got {arr.shape[0]}"))
+        return None
+    for i, (lo, hi) in enumerate(arr):
+        if lo >= hi:
+            problems.append((f"{path}[{i}]", f"lower bound {lo:g} is not below upper bound {hi:g}"))
+            return None
+    return arr
+
+
+def _check_point(value: Any, path: str, n: int, problems: list) -> np.ndarray | None:
+    if not isinstance(value, list) or len(value) != n or not all(_is_number(v) for v in value):
+        problems.append((path, f"expected a list of {n} finite numbers (state dimension {n})"))
+        return None
+    return np.asarray(value, dtype=float)
+
+
+def _check_goal_changes(changes: Any, n: int, ws: np.ndarray, blind: list[np.ndarray], sc: dict,
+                        problems: list) -> None:
+    """``goal_changes``: a list of {at_s, goal}; each goal valid like ``target``, at_s within the run."""
+    if not isinstance(changes, list):
+        problems.append(("goal_changes", "expected a list of {at_s: seconds, goal: [..]} mappings"))
+        return
+    if len(changes) > MAX_GOAL_CHANGES:
+        problems.append(("goal_changes", f"at most {MAX_GOAL_CHANGES} goal changes (goal_pose keeps "
+                                         f"{MAX_GOAL_CHANGES + 1} goals for late joiners), got {len(changes)}"))
+    max_t = _get(sc, "sim.max_sim_time") if isinstance(sc.get("sim"), dict) else None
+    for i, change in enumerate(changes):
+        path = f"goal_changes[{i}]"
+        if not isinstance(change, dict) or set(change) != {"at_s", "goal"}:
+            problems.append((path, f"expected a mapping with exactly the keys at_s and goal, got {change!r}"))
+            continue
+        at = change["at_s"]
+        if not _is_number(at) or at <= 0:
+            problems.append((f"{path}.at_s", f"must be a positive number of seconds, got {at!r}"))
+        elif _is_number(max_t) and at >= max_t:
+            problems.append((f"{path}.at_s", f"{at} s is not before sim.max_sim_time = {max_t} s"))
+        goal = _check_point(change["goal"], f"{path}.goal", n, problems)
+        if goal is None:
+            continue
+        reason = goal_problem(goal, Box(ws[:, 0], ws[:, 1]), [Box(b[:, 0], b[:, 1]) for b in blind])
+        if reason is not None:
+            problems.append((f"{path}.goal", reason))
+
+
+def validate(raw: Any, source: str = "") -> dict:
+    """Return the resolved scenario (defaults filled in) or raise ScenarioError listing every problem."""
+    problems: list[tuple[str, str]] = []
+    if not isinstance(raw, dict):
+        raise ScenarioError([("", f"a scenario must be a mapping, got {type(raw).__name__}")], source)
+    for key in REQUIRED:
+        if key not in raw:
+            problems.append((key, "required key is missing"))
+    sc = _merge_defaults(raw, DEFAULTS, "", problems)
+    bad_paths = {p for p, _ in problems}
+
+    def check(paths: tuple, pred: Callable[[Any], bool], reason: str) -> None:
+        for p in paths:
+            if p in bad_paths or p.split(".")[0] in bad_paths:
+                continue
+            try:
+                v = _get(sc, p)
+            except (KeyError, TypeError):
+                continue
+            if not pred(v):
+                problems.append((p, f"{reason}, got {v!r}"))
+
+    check(_POSITIVE, lambda v: _is_number(v) and v > 0, "must be a positive number")
+    check(_NON_NEGATIVE, lambda v: _is_number(v) and v >= 0, "must be a non-negative number")
+    check(_INTEGERS, lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0,
+          "must be a non-negative integer")
+    check(_BOOLS, lambda v: isinstance(v, bool), "must be true or false")
+    check(("gate.drop_probability",), lambda v: _is_number(v) and 0 <= v < 1, "must be a probability in [0, 1)")
+    check(("exploration.p_prior",), lambda v: _is_number(v) and 0 < v < 1, "must be a probability in (0, 1)")
+    check(("reachability.exit_margin",), lambda v: not _is_number(v) or v > 0,
+          "must be positive (the strict '>' of eq. reachOriginal1 needs a margin)")
+    sim = sc.get("sim") if isinstance(sc.get("sim"), dict) else {}
+    if sim.get("lockstep") is False and _is_number(sim.get("real_time_factor")) and sim["real_time_factor"] == 0:
+        problems.append(("sim.lockstep", "false needs sim.real_time_factor > 0 (real-time mode); "
+                                         "real_time_factor 0 means lockstep"))
+    check(("name",), lambda v: isinstance(v, str) and v != "", "must be a non-empty string")
+    for path, allowed in _ENUMS.items():
+        check((path,), lambda v, a=allowed: v in a, f"must be one of {list(allowed)}")
+    check(("risk.n_samples",), lambda v: not isinstance(v, int) or v >= 100, "must be at least 100")
+    for path, low in _AT_LEAST.items():
+        check((path,), lambda v, lo=low: not isinstance(v, int) or v >= lo, f"must be at least {low}")
+
+    ws = _check_box(sc.get("workspace"), "workspace", problems) if "workspace" in sc else None
+    n = ws.shape[0] if ws is not None else None
+    ub = _check_box(sc.get("input_bounds"), "input_bounds", problems) if "input_bounds" in sc else None
+    if ub is not None and not np.all((ub[:, 0] <= 0) & (ub[:, 1] >= 0)):
+        problems.append(("input_bounds", "the input box must contain u = 0 (the hover command)"))
+    blind: list[np.ndarray] = []
+    if n is not None:
+        regions = sc.get("blind_regions")
+        if not isinstance(regions, list):
+            problems.append(("blind_regions", "expected a list of boxes"))
+        else:
+            for i, b in enumerate(regions):
+                arr = _check_box(b, f"blind_regions[{i}]", problems, n)
+                if arr is not None:
+                    if np.any(arr[:, 0] < ws[:, 0]) or np.any(arr[:, 1] > ws[:, 1]):
+                        problems.append((f"blind_regions[{i}]", "box reaches outside the workspace"))
+                    blind.append(arr)
+        for key in ("start", "target"):
+            if key not in sc:
+                continue
+            p = _check_point(sc[key], key, n, problems)
+            if p is None:
+                continue
+            if np.any(p < ws[:, 0]) or np.any(p > ws[:, 1]):
+                problems.append((key, f"{p.tolist()} is outside the workspace {ws.tolist()}"))
+            for i, b in enumerate(blind):
+                if np.all(p >= b[:, 0]) and np.all(p <= b[:, 1]):
+                    problems.append((key, f"{p.tolist()} lies in blind_regions[{i}]; the paper's Assumption 3 "
+                                          "requires start and target in the observed region"))
+        _check_goal_changes(sc.get("goal_changes"), n, ws, blind, sc, problems)
+        if ub is not None and "dynamics" not in bad_paths:
+            from blind_planner.models.true_dynamics import ControlAffineDynamics
+            try:
+                dyn = ControlAffineDynamics.from_spec(sc["dynamics"], n)
+                if dyn.m != ub.shape[0]:
+                    problems.append(("input_bounds", f"wrong shape: dynamics has m = {dyn.m} inputs but "
+                                                     f"input_bounds has {ub.shape[0]} pairs"))
+            except ConfigError as exc:
+                problems.append((exc.key_path, exc.reason))
+        ps = sc.get("partition", {})
+        if _is_number(ps.get("h_min")) and _is_number(ps.get("coarse_size")) and ps["h_min"] > ps["coarse_size"]:
+            problems.append(("partition.h_min", f"h_min {ps['h_min']} exceeds coarse_size {ps['coarse_size']}"))
+    if problems:
+        raise ScenarioError(problems, source)
+    return sc
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``"risk.lambda=300"`` -> ``("risk.lambda", 300)``; the value is read as YAML."""
+    if "=" not in text:
+        raise ConfigError("--set", f"expected key.path=value, got {text!r}")
+    key, value = text.split("=", 1)
+    key = key.strip()
+    if not key or any(not part for part in key.split(".")):
+        raise ConfigError("--set", f"bad key path {key!r} in {text!r}")
+    try:
+        parsed = yaml.safe_load(value)
+    except yaml.YAMLError as exc:
+        raise ConfigError(key, f"value {value!r} is not valid YAML: {exc}") from None
+    return key, parsed
+
+
+def apply_overrides(raw: dict, overrides: list[str]) -> dict:
+    out = copy.deepcopy(raw)
+    for text in overrides:
+        key, value = parse_override(text)
+        cur = out
+        parts = key.split(".")
+        for part in parts[:-1]:
+            if not isinstance(cur.get(part, {}), dict):
+                raise ConfigError(key, f"{part!r} is not a mapping, cannot set {key}")
+            cur = cur.setdefault(part, {})
+        cur[parts[-1]] = value
+    return out
+
+
+def read_yaml(path: str | Path) -> Any:
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError("", f"cannot read scenario file {path}: {exc.strerror}") from None
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError("", f"{path} is not valid YAML: {exc}") from None
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario; ``data`` is the fully resolved mapping (what metrics.json stores)."""
+
+    data: dict
+
+    @classmethod
+    def load(cls, path: str | Path, overrides: list[str] | None = None) -> Scenario:
+        raw = read_yaml(path)
+        if isinstance(raw, dict) and overrides:
+            raw = apply_overrides(raw, overrides)
+        return cls(validate(raw, str(path)))
+
+    @classmethod
+    def from_dict(cls, raw: dict, overrides: list[str] | None = None) -> Scenario:
+        if overrides:
+            raw = apply_overrides(raw, overrides)
+        return cls(validate(raw))
+
+    def __getitem__(self, path: str) -> Any:
+        return _get(self.data, path)
+
+    @property
+    def n(self) -> int:
+        return len(self.data["workspace"])
+
+    @property
+    def m(self) -> int:
+        return len(self.data["input_bounds"])
+
+    @property
+    def workspace(self) -> Box:
+        return Box.from_bounds(self.data["workspace"])
+
+    @property
+    def input_box(self) -> Box:
+        return Box.from_bounds(self.data["input_bounds"])
+
+    @property
+    def blind_regions(self) -> list[Box]:
+        return [Box.from_bounds(b) for b in self.data["blind_regions"]]
+
+    @property
+    def start(self) -> np.ndarray:
+        return np.asarray(self.data["start"], dtype=float)
+
+    @property
+    def target(self) -> np.ndarray:
+        return np.asarray(self.data["target"], dtype=float)
+
+    @property
+    def goal_changes(self) -> list[tuple[int, np.ndarray]]:
+        """``goal_changes`` as (stamp in ns, goal ``(n,)``), in the order given."""
+        return [(int(round(float(c["at_s"]) * 1e9)), np.asarray(c["goal"], dtype=float))
+                for c in self.data["goal_changes"]]
+
+    @property
+    def period_ns(self) -> int:
+        """Control period in integer nanoseconds: the lockstep stamp unit (t_k = k * period_ns)."""
+        return int(round(1e9 / float(self.data["control"]["rate_hz"])))
+
+    @property
+    def max_sim_time_ns(self) -> int:
+        """``sim.max_sim_time`` in integer nanoseconds (the run's sim-time horizon)."""
+        return int(round(float(self.data["sim"]["max_sim_time"]) * 1e9))
+
+    @property
+    def dt(self) -> float:
+        """Control period in seconds, ``period_ns * 1e-9``."""
+        return self.period_ns * 1e-9
+
+    def dynamics(self):
+        """True dynamics: for the simulator and tests only, never for the planner."""
+        from blind_planner.models.true_dynamics import ControlAffineDynamics
+        return ControlAffineDynamics.from_spec(self.data["dynamics"], self.n)
+
+    def dump(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.write_text(yaml.safe_dump(self.data, sort_keys=False))
+        return path
+
+
+NODE_NAMES = ("quadrotor_sim", "observation_gate", "identification", "ssp_planner", "controller")
+
+
+def node_parameters(scenario: Scenario, scenario_file: str | Path, monitored: bool = False) -> dict[str, dict]:
+    """Flat ROS parameters per node, derived from the scenario.
+
+    ``monitored``: a run monitor also subscribes ``ground_truth/pose``; the simulator then waits for
+    two subscribers (gate and monitor) before step 0, so the recording starts at step 0.
+    """
+    common = {"use_sim_time": True, "scenario_file": str(scenario_file)}
+    s = scenario
+    return {
+        "quadrotor_sim": {**common, "use_sim_time": False, "rate_hz": float(s["control.rate_hz"]),
+                          "lockstep": bool(s["sim.lockstep"]), "real_time_factor": float(s["sim.real_time_factor"]),
+                          "tracking": s["sim.tracking"], "seed": int(s["sim.seed"]),
+                          "command_timeout_s": float(s["sim.command_timeout_s"]), "gui": bool(s["sim.gui"]),
+                          "min_pose_subscribers": 2 if monitored else 1, "startup_settle_s": 1.0 if monitored else 0.5},
+        "observation_gate": {**common, "noise_std": float(s["gate.noise_std"]),
+                             "drop_probability": float(s["gate.drop_probability"]), "seed": int(s["gate.seed"])},
+        "identification": {**common},
+        "ssp_planner": {**common, "lambda": float(s["risk.lambda"])},
+        "controller": {**common},
+    }
+
+
+def node_parameter_files(scenario: Scenario, out_dir: str | Path, monitored: bool = False) -> dict[str, Path]:
+    """Write the resolved scenario and one ROS params file per node into ``out_dir``; return the paths."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    scenario_file = scenario.dump(out_dir / "scenario.resolved.yaml")
+    paths = {}
+    for node, params in node_parameters(scenario, scenario_file.resolve(), monitored).items():
+        p = out_dir / f"{node}.params.yaml"
+        p.write_text(yaml.safe_dump({"/**": {"ros__parameters": params}}, sort_keys=True))
+        paths[node] = p
+    return paths
