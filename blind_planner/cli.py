@@ -69,17 +69,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _load(args: argparse.Namespace, extra: Sequence[str] = ()) -> Scenario:
+    """The scenario of ``--scenario`` with the ``--set`` overrides (and ``extra`` ones).
+
+    Raises ConfigError; :func:`main` turns it into exit status 2.
+    """
     return Scenario.load(args.scenario, list(args.overrides) + list(extra))
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
     import yaml
 
-    try:
-        scenario = _load(args)
-    except ConfigError as exc:
-        print(exc, file=sys.stderr)
-        return EXIT_USAGE
+    scenario = _load(args)
     sys.stdout.write(yaml.safe_dump(scenario.data, sort_keys=False))
     return EXIT_OK
 
@@ -99,11 +99,7 @@ def _run_one(scenario: Scenario, out: Path, args: argparse.Namespace):
 def cmd_run(args: argparse.Namespace) -> int:
     from blind_planner.run.orchestrator import summary_line
 
-    try:
-        scenario = _load(args)
-    except ConfigError as exc:
-        print(exc, file=sys.stderr)
-        return EXIT_USAGE
+    scenario = _load(args)
     outcome = _run_one(scenario, Path(args.out), args)
     print(summary_line(outcome.metrics))
     print(f"run folder: {args.out}")
@@ -153,11 +149,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from blind_planner.run.results import RunResult
 
     out = Path(args.out)
-    try:  # every scenario is validated before the first run starts
-        scenarios = [(lam, _load(args, [f"risk.lambda={yaml_float(lam)}"])) for lam in args.lambdas]
-    except ConfigError as exc:
-        print(exc, file=sys.stderr)
-        return EXIT_USAGE
+    # every scenario is validated before the first run starts
+    scenarios = [(lam, _load(args, [f"risk.lambda={yaml_float(lam)}"])) for lam in args.lambdas]
     out.mkdir(parents=True, exist_ok=True)
     entries: list[dict] = []
     all_ok = True
@@ -187,6 +180,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     commands = {"validate": cmd_validate, "run": cmd_run, "compare": cmd_compare, "topics": _cmd_topics}
     try:
         return commands[args.command](args)
+    except ConfigError as exc:   # a bad scenario or override, in any subcommand: the one place for status 2
+        print(exc, file=sys.stderr)
+        return EXIT_USAGE
     except KeyboardInterrupt:  # before the orchestrator took over the signals, or in a tool
         print("interrupted", file=sys.stderr)
         return EXIT_FAILED

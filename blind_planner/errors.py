@@ -4,6 +4,8 @@ Every error raised on purpose by blind_planner derives from :class:`BlindPlanner
 message names the key, shape or topic at fault so that a user can act on it.
 """
 
+from msg_adapters.errors import MessageError as _AdapterMessageError
+
 
 class BlindPlannerError(Exception):
     """Base class of every error raised on purpose by blind_planner."""
@@ -25,16 +27,13 @@ class ShapeError(BlindPlannerError, ValueError):
     """An array argument has the wrong shape; the message names the argument and both shapes."""
 
 
-class MessageError(BlindPlannerError):
+class MessageError(BlindPlannerError, _AdapterMessageError):
     """A ROS message could not be decoded into a domain object (NaN, wrong frame, wrong schema...).
 
-    ``topic`` names where the message came from when known.
+    ``topic`` names where the message came from when known. It derives from
+    :class:`msg_adapters.errors.MessageError`, which is what msg_adapters raises: catch that base
+    class wherever a message from msg_adapters or blind_planner may be bad.
     """
-
-    def __init__(self, reason: str, topic: str = ""):
-        self.topic = topic
-        self.reason = reason
-        super().__init__(f"[{topic}] {reason}" if topic else reason)
 
 
 class InfeasibleError(BlindPlannerError):

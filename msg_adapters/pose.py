@@ -4,6 +4,8 @@ The state is the position in the ``map`` frame; for a planar (n = 2) state the m
 the flight altitude, which is not part of the state.
 """
 
+import copy
+
 import numpy as np
 from geometry_msgs.msg import PoseStamped
 
@@ -40,3 +42,14 @@ def pose_to_state(msg: PoseStamped, n: int, frame_id: str | None = DEFAULT_FRAME
     if not 1 <= n <= 3:
         raise ValueError(f"pose_to_state: state dimension must be 1..3, got {n}")
     return np.array(values[:n], dtype=float), stamp_to_ns(msg.header.stamp)
+
+
+def with_position(msg: PoseStamped, x) -> PoseStamped:
+    """A copy of ``msg`` whose first ``len(x)`` position coordinates are ``x`` (all else kept)."""
+    x = np.asarray(x, dtype=float).reshape(-1)
+    if x.shape[0] > 3:
+        raise ValueError(f"with_position: at most 3 coordinates, got {x.shape[0]}")
+    out = copy.deepcopy(msg)
+    for axis, value in zip(("x", "y", "z"), x):
+        setattr(out.pose.position, axis, float(value))
+    return out

@@ -1,6 +1,8 @@
-"""builtin_interfaces/Time <-> integer nanoseconds (exact, so stamps can key lockstep steps)."""
+"""builtin_interfaces/Time and rosgraph_msgs/Clock <-> integer nanoseconds (exact, so stamps can key
+lockstep steps)."""
 
 from builtin_interfaces.msg import Time
+from rosgraph_msgs.msg import Clock
 
 NS_PER_S = 1_000_000_000
 
@@ -13,6 +15,15 @@ def ns_to_stamp(ns: int) -> Time:
     if ns < 0:
         raise ValueError(f"ns_to_stamp: time must be non-negative, got {ns}")
     return Time(sec=int(ns // NS_PER_S), nanosec=int(ns % NS_PER_S))
+
+
+def ns_to_clock(ns: int) -> Clock:
+    """Sim time ``ns`` -> a ``/clock`` message."""
+    return Clock(clock=ns_to_stamp(ns))
+
+
+def clock_to_ns(msg: Clock) -> int:
+    return stamp_to_ns(msg.clock)
 
 
 def ns_to_s(ns: int) -> float:

@@ -4,6 +4,7 @@ import numpy as np
 from geometry_msgs.msg import TwistStamped
 
 from ._checks import require_finite, require_frame
+from .errors import MessageError
 from .stamps import ns_to_stamp, stamp_to_ns
 
 DEFAULT_FRAME = "map"
@@ -29,6 +30,5 @@ def twist_to_input(msg: TwistStamped, m: int, frame_id: str | None = DEFAULT_FRA
     require_finite(values + (ang.x, ang.y, ang.z), "twist", topic)
     require_frame(msg.header.frame_id, frame_id, topic)
     if any(v != 0.0 for v in values[m:]):
-        from blind_planner.errors import MessageError
         raise MessageError(f"twist has non-zero linear components beyond input dimension {m}: {values}", topic)
     return np.array(values[:m], dtype=float), stamp_to_ns(msg.header.stamp)

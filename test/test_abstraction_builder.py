@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from blind_planner.abstraction.builder import AbstractionBuilder
+from blind_planner.abstraction.builder import SEED_FACET_STRIDE, SEED_TILE_STRIDE, AbstractionBuilder, blind_facet_seed
 from blind_planner.abstraction.document import CERTIFIED, FAILURE, Abstraction
 from blind_planner.models.true_dynamics import true_affine_linearisation
 from blind_planner.scenario.config import Scenario
@@ -66,3 +66,33 @@ def test_blind_results_are_cached_and_stay_valid_after_refinement(built):
 def test_json_round_trip_is_exact(built):
     _, _, a = built
     assert Abstraction.from_dict(a.to_dict()).to_dict() == a.to_dict()
+
+
+def _blind_time_bounds(margin: float) -> dict[int, float]:
+    """Time bound per facet of the one blind tile of a 1 m blind box, Theta from its west neighbour."""
+    s = Scenario.load("config/ci_small.yaml", ["risk.n_samples=300", "blind_regions=[[[0,1],[0,1]]]",
+                                               "start=[-2.5,3.0]", "target=[-2.5,-3.0]",
+                                               f"risk.blind_exit_margin={margin}"])
+    b = AbstractionBuilder(s)
+    west = b.partition.locate([-0.5, 0.5])
+    b.add_identified(west, true_affine_linearisation(s.dynamics(), b.partition.box(west).center))
+    (tile,) = [t for t in b.partition.tile_ids() if b.partition.is_blind(t)]
+    return {act.facet: act.time_bound for act in b.build(0).tiles[tile].blind_actions}
+
+
+def test_blind_exit_margin_sets_the_blind_time_bound():
+    """``risk.blind_exit_margin`` is the certified exit speed of a blind tile: where Theta is only partly
+    certified (rho < 1) the bound is width / margin, so doubling the margin halves it; facets whose
+    whole Theta is certified (exit with the drift, faster than the margin) keep their bound."""
+    slow, fast = _blind_time_bounds(0.1), _blind_time_bounds(0.2)
+    assert set(slow) == set(fast) == {0, 1, 2, 3}
+    halved = [k for k in slow if slow[k] == pytest.approx(1.0 / 0.1, rel=1e-4)]   # 1 m tile
+    assert halved, slow
+    for k in slow:
+        assert fast[k] == pytest.approx(slow[k] / 2 if k in halved else slow[k], rel=1e-3), (k, slow, fast)
+
+
+def test_blind_facet_seeds_are_distinct_and_reproducible():
+    seeds = {blind_facet_seed(7, t, k) for t in range(2000) for k in range(6)}
+    assert len(seeds) == 2000 * 6
+    assert blind_facet_seed(7, 3, 2) == 7 + SEED_TILE_STRIDE * 3 + SEED_FACET_STRIDE * 2

@@ -1,5 +1,6 @@
 """``blind-planner`` command line: exit statuses, validation before any process, compare's outputs."""
 
+import argparse
 import io
 import json
 import subprocess
@@ -57,6 +58,45 @@ def test_run_validates_before_starting_anything(bad_scenario, tmp_path, capsys):
     assert cli.main(["run", "--scenario", str(bad_scenario), "--out", str(out)]) == 2
     assert "invalid scenario" in capsys.readouterr().err
     assert not out.exists()  # no params files, no logs: nothing was started
+
+
+def _scenario_commands() -> dict[str, list[str]]:
+    """Every subcommand that takes ``--scenario``, with the other arguments it requires."""
+    parser = cli.build_parser()
+    (sub,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    out = {}
+    for name, p in sub.choices.items():
+        options = {o for a in p._actions for o in a.option_strings}
+        if "--scenario" in options:
+            out[name] = (["--out", "OUT"] if "--out" in options else []) + (["--lambdas", "1"] if "--lambdas" in options
+                                                                            else [])
+    return out
+
+
+def test_every_scenario_command_is_covered():
+    assert set(_scenario_commands()) == {"validate", "run", "compare"}
+
+
+@pytest.mark.parametrize("command", sorted(_scenario_commands()))
+@pytest.mark.parametrize("in_process", [False, True])
+@pytest.mark.parametrize("bad", ["file", "override"])
+def test_a_bad_scenario_exits_2_in_every_command(command, in_process, bad, bad_scenario, case_study_path, tmp_path,
+                                                 monkeypatch, capsys):
+    """One place (``cli.main``) turns a configuration error into status 2, before anything runs."""
+    extra = _scenario_commands()[command]
+    if in_process and "--out" not in extra:
+        pytest.skip(f"{command} does not run anything")
+    calls = []
+    monkeypatch.setattr(cli, "_run_one", lambda *a: calls.append(a))
+    out = tmp_path / "out"
+    argv = [command, "--scenario", str(bad_scenario if bad == "file" else case_study_path)]
+    argv += [str(out) if a == "OUT" else a for a in extra] + (["--in-process"] if in_process else [])
+    if bad == "override":
+        argv += ["--set", "risk.blind_exit_margin=0"]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert ("colour: unknown key" if bad == "file" else "risk.blind_exit_margin: must be a positive number") in err
+    assert calls == [] and not out.exists()
 
 
 def test_argument_errors_exit_2_and_help_exits_0(case_study_path, capsys):

@@ -51,6 +51,25 @@ def test_same_scenario_twice_is_identical():
         assert np.array_equal(ra.x, rb.x) and np.array_equal(ra.u, rb.u)
 
 
+def test_the_time_limit_is_one_rule_in_the_loop_and_the_tracker():
+    """``sim.max_sim_time`` not a multiple of the period: the in-process loop and the run tracker both end
+    at ``Scenario.max_steps``, the first step at or after the limit (the simulator node: test_sim_node)."""
+    from blind_planner.run.tracker import RunTracker
+
+    s = Scenario.load("config/ci_small.yaml", ["sim.max_sim_time=0.12"])
+    assert s.max_steps == 3 and s.max_stamp_ns == 150_000_000
+    res = run_closed_loop(s)
+    assert res.result is RunResult.TIMEOUT, res.failure_reason
+    assert [r.t_ns for r in res.rows] == [k * s.period_ns for k in range(s.max_steps + 1)]
+    assert "sim.max_sim_time = 0.12 s" in res.failure_reason
+    tracker = RunTracker(s, None)
+    for k in range(s.max_steps):
+        tracker.on_pose(k * s.period_ns, s.start)
+        assert not tracker.ended, k
+    tracker.on_pose(s.max_steps * s.period_ns, s.start)
+    assert tracker.result is RunResult.TIMEOUT and tracker.end_stamp == s.max_stamp_ns
+
+
 def test_in_process_cli_run_writes_its_files_even_when_it_fails(tmp_path):
     from blind_planner.cli import main
 

@@ -61,6 +61,9 @@ def test_case_study_loads_with_defaults():
         (lambda r: r["exploration"].update(p_prior=5), "exploration.p_prior", "probability"),
         (lambda r: r["sim"].update(lockstep=False), "sim.lockstep", "real_time_factor > 0"),
         (lambda r: r.update(reachability={"exit_margin": 0}), "reachability.exit_margin", "positive"),
+        (lambda r: r["risk"].update(blind_exit_margin=0), "risk.blind_exit_margin", "positive"),
+        (lambda r: r["risk"].update(blind_exit_margin=-0.1), "risk.blind_exit_margin", "positive"),
+        (lambda r: r["risk"].update(blind_exit_margin="fast"), "risk.blind_exit_margin", "positive"),
         (lambda r: r.update(identification={"min_samples": 1}), "identification.min_samples", "at least 3"),
         (lambda r: r["control"].update(max_dropout_steps=-1), "control.max_dropout_steps", "non-negative integer"),
         (lambda r: r["control"].update(max_dropout_steps=1.5), "control.max_dropout_steps", "non-negative integer"),
@@ -87,6 +90,23 @@ def test_each_error_names_its_key(mutate, key, words):
     reason = dict(problems)[key]
     assert words in reason, (key, reason)
     assert key in text
+
+
+def test_blind_exit_margin_default_and_override():
+    assert Scenario.load("config/case_study.yaml")["risk.blind_exit_margin"] == 0.1
+    assert Scenario.from_dict(ROOT_SCENARIO, ["risk.blind_exit_margin=0.25"])["risk.blind_exit_margin"] == 0.25
+
+
+@pytest.mark.parametrize("rate_hz, max_sim_time, steps", [
+    (20.0, 2000.0, 40000),     # a multiple of the period
+    (20.0, 0.12, 3),           # not a multiple: the first step at or after 0.12 s is t = 0.15 s
+    (20.0, 0.1, 2),            # exactly on a step
+    (30.0, 1.0, 31),           # period 33333333 ns: step 30 is at 0.99999999 s < 1 s
+])
+def test_max_steps_is_the_first_step_at_or_after_max_sim_time(rate_hz, max_sim_time, steps):
+    s = Scenario.from_dict(ROOT_SCENARIO, [f"control.rate_hz={rate_hz}", f"sim.max_sim_time={max_sim_time}"])
+    assert s.max_steps == steps
+    assert s.max_stamp_ns == steps * s.period_ns >= s.max_sim_time_ns > (steps - 1) * s.period_ns
 
 
 def test_all_problems_reported_at_once():
@@ -144,7 +164,7 @@ def test_eval_is_never_used_for_expressions():
     marker = "/tmp/blind_planner_eval_marker"
     code = f"open('{marker}', 'w')"
     r = subprocess.run([sys.executable, "-c", (
-        "from blind_planner.models.true_dynamics import parse_expression\n"
+        "from blind_planner.models.expressions import parse_expression\n"
         "from blind_planner.errors import ConfigError\n"
         f"try:\n    parse_expression({code!r}, 2, 'dynamics.f[0]')\n"
         "except ConfigError as e:\n    print('rejected')\n")],

@@ -89,7 +89,7 @@ def test_single_drop_keeps_reach_and_dead_reckons(oracle_world):
     assert out1.events == [{"event": "dropout", "steps": 1}]     # no sight loss, no mode change
     assert out1.mode is Mode.REACH and out1.tile == out0.tile and not out1.tile_blind
     pred = core.dropouts.state
-    # Dead reckoning vs the truth: within the model's error over the tile (DESIGN §7.3), ~1 % of the
+    # Dead reckoning vs the truth: within the model's error over the tile (docs/ARCHITECTURE.md §9.3), ~1 % of the
     # distance travelled (holding the last pose would be 100 %).
     err = np.linalg.norm(pred - x1)
     assert err < 1e-2 and err < 0.02 * np.linalg.norm(x1 - x0), (pred, x1)

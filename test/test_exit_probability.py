@@ -1,4 +1,4 @@
-"""Exit-facet probabilities: the paper's volume ratios and open-loop rollouts (§IV-A, DESIGN §7.6)."""
+"""Exit-facet probabilities: the paper's volume ratios and open-loop rollouts (§IV-A, docs/ARCHITECTURE.md §9.6)."""
 
 import json
 
@@ -211,7 +211,7 @@ def test_rollout_under_the_nominal_model_hits_the_intended_facet(case):
 
 
 def test_paper_probability_overstates_the_open_loop_hit_rate(case):
-    """DESIGN §7.6: p_intended ~ 1 (renormalised) while the rollout hit rate is far lower."""
+    """docs/ARCHITECTURE.md §9.6: p_intended ~ 1 (renormalised) while the rollout hit rate is far lower."""
     box, theta, sol, entry, schedule = case
     paper = paper_exit_probabilities(box, sol.vertex_inputs, theta, 10_000, seed=0)
     roll = rollout_exit_probabilities(box, schedule, theta, entry, n_samples=4000, seed=0)

@@ -141,3 +141,19 @@ def test_identification_waits_for_a_pose_to_apply_a_goal():
     seen = core.step(2 * DT, x, u)
     assert [e["goal"] for e in seen.events if e["event"] == "goal_applied"] == [goal.tolist()]
     assert core.builder.target.tolist() == goal.tolist()
+
+
+def test_scenario_goal_changes_are_scheduled_from_the_scenario_not_from_messages():
+    """A core switches at a scheduled change with no goal_pose message at all (a late-matching
+    subscription cannot make a lockstep run depend on discovery); the message, when it comes, is a
+    recognised duplicate that queues nothing."""
+    s = Scenario.load("config/ci_small.yaml", ["goal_changes=[{at_s: 1.0, goal: [-3.0, -2.5]}]"])
+    schedule = GoalSchedule.for_scenario(s)
+    assert [(g.effective_ns, g.goal.tolist()) for g in schedule.scheduled] == [(1_000_000_000, [-3.0, -2.5])]
+    reason, again = schedule.request(np.array([-3.0, -2.5]), 1_000_000_000)
+    assert reason is None and again.duplicate and len(schedule) == 1
+    reason, other = schedule.request(np.array([-3.0, -2.5]), 1_500_000_000)   # another stamp: a new goal
+    assert reason is None and not other.duplicate and len(schedule) == 2
+    planner = PlannerCore(s)
+    assert planner.goals.scheduled and planner.goals.due(950_000_000) is None
+    assert planner.goals.due(1_000_000_000).goal.tolist() == [-3.0, -2.5]

@@ -1,5 +1,7 @@
 """Tests of blind_planner.models.identification: hand cases, exact affine systems, and the true case-study dynamics."""
 
+from functools import partial
+
 import numpy as np
 import pytest
 
@@ -14,23 +16,12 @@ from blind_planner.models.identification import (
     finite_difference_samples,
     identify_affine,
 )
+from blind_planner.models.ode import rk4
 from blind_planner.models.true_dynamics import ControlAffineDynamics, true_affine_linearisation
 
 DT = 0.05  # 20 Hz control
 U_BOX = Box([-5.0, -5.0], [5.0, 5.0])
 CASE = ControlAffineDynamics.case_study()
-
-
-def rk4_step(dyn: ControlAffineDynamics, x: np.ndarray, u: np.ndarray, h: float, substeps: int = 10) -> np.ndarray:
-    """Fine RK4 over one control period with the input held constant (the truth)."""
-    s = h / substeps
-    for _ in range(substeps):
-        k1 = dyn.velocity(x, u)
-        k2 = dyn.velocity(x + 0.5 * s * k1, u)
-        k3 = dyn.velocity(x + 0.5 * s * k2, u)
-        k4 = dyn.velocity(x + s * k3, u)
-        x = x + s / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-    return x
 
 
 def run_online(dyn, tile: Box, input_box: Box, prior=None, max_steps: int = 40, drop=(), **kw):
@@ -45,7 +36,7 @@ def run_online(dyn, tile: Box, input_box: Box, prior=None, max_steps: int = 40, 
         u = ident.next_input(meas)
         assert input_box.contains(u, tol=1e-12)
         ident.add(t, meas, u)
-        x = rk4_step(dyn, x, u, DT)
+        x = rk4(partial(dyn.velocity, u=u), x, DT, 10)   # the truth: fine RK4, input held
         t += DT
         steps += 1
         excursion = max(excursion, float(np.max(np.abs(x - tile.center))))

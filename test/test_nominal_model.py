@@ -1,4 +1,4 @@
-"""Blind-tile nominal model selection (paper eq. bigOptimization; DESIGN §7.1, §7.5, §7.8)."""
+"""Blind-tile nominal model selection (paper eq. bigOptimization; docs/ARCHITECTURE.md §9.1, §9.5, §9.8)."""
 
 import json
 
@@ -90,7 +90,7 @@ def test_phase_one_matches_brute_force_grid(case_tile):
 
 @pytest.mark.parametrize("method", METHODS)
 def test_infeasible_action_is_inadmissible_not_an_exception(method):
-    """Drift -6 m/s on x1 with |u| <= 5: the +x1 facet cannot be reached (DESIGN §7.5)."""
+    """Drift -6 m/s on x1 with |u| <= 5: the +x1 facet cannot be reached (docs/ARCHITECTURE.md §9.5)."""
     box = Box([0, 0], [1, 1])
     theta = ModelSet(_single_integrator(2, c=np.array([-6.0, 0.0]), x_ref=box.center), 0.01, 0.01, 0.01)
     sol = select_nominal_model(box, 1, theta, U2, method=method)
@@ -199,7 +199,7 @@ def test_three_dimensional_tile_is_sound():
 
 
 def test_worst_case_exit_time_bounds_sampled_closed_loops(case_tile, solved):
-    """T = width / c1 over Theta_reach (DESIGN §7.8) bounds the true exit time of the continuous
+    """T = width / c1 over Theta_reach (docs/ARCHITECTURE.md §9.8) bounds the true exit time of the continuous
     piecewise-affine closed loop for models sampled in Theta_reach; the nominal bound is shorter."""
     box, theta = case_tile
     k = 1

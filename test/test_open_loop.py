@@ -1,6 +1,7 @@
-"""Open-loop schedules across blind tiles (paper eq. openLoopcontroller; DESIGN §7.1, §7.6)."""
+"""Open-loop schedules across blind tiles (paper eq. openLoopcontroller; docs/ARCHITECTURE.md §9.1, §9.6)."""
 
 import json
+from functools import partial
 
 import numpy as np
 import pytest
@@ -20,6 +21,7 @@ from blind_planner.blind.schedule import (
 )
 from blind_planner.geometry.boxes import Box
 from blind_planner.models.affine import AffineModel, predicted_model_set
+from blind_planner.models.ode import rk4
 from blind_planner.models.true_dynamics import ControlAffineDynamics, true_affine_linearisation
 
 U2 = Box([-5.0, -5.0], [5.0, 5.0])
@@ -230,15 +232,8 @@ def test_drift_under_the_true_dynamics_is_bounded(case_legs):
         sch = build_schedule(entry, legs, DT, 60.0, robust=robust, input_box=U2)
         x = sch.nominal_states[0].copy()
         dev = 0.0
-        h = DT / 10
         for k in range(sch.n_steps):
-            u = sch.inputs[k]
-            for _ in range(10):
-                k1 = dyn.velocity(x, u)
-                k2 = dyn.velocity(x + 0.5 * h * k1, u)
-                k3 = dyn.velocity(x + 0.5 * h * k2, u)
-                k4 = dyn.velocity(x + h * k3, u)
-                x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            x = rk4(partial(dyn.velocity, u=sch.inputs[k]), x, DT, 10)
             dev = max(dev, float(np.linalg.norm(x - sch.nominal_states[k + 1])))
         out[robust] = (dev, x)
     print(f"\ntrue-dynamics drift: paper schedule {out[False][0]:.3f} m, robust {out[True][0]:.3f} m; "

@@ -1,5 +1,7 @@
 """Facet reachability (paper eqs. reachOriginal1-4): hand cases, HiGHS agreement, closed-loop simulation."""
 
+import re
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -10,6 +12,7 @@ from scipy.optimize import linprog
 from blind_planner.errors import ShapeError
 from blind_planner.geometry.boxes import Box, barycentric_weights, incidence, unit_normals
 from blind_planner.models.affine import AffineModel
+from blind_planner.models.ode import rk4
 from blind_planner.models.true_dynamics import ControlAffineDynamics
 from blind_planner.reach.facet import (
     ModelBatch,
@@ -105,6 +108,37 @@ def test_argument_validation():
     batch = ModelBatch.from_models([_single_integrator()])
     with pytest.raises(ShapeError, match="tiles_lo"):
         facet_reachability(np.zeros((2, 2)), np.ones((2, 2)), batch, UNIT_INPUT)
+
+
+_GOOD = (np.eye(2), np.ones((2, 3)), np.zeros(2), np.zeros(2))   # A (n, n), B (n, m), c (n,), x_ref (n,)
+
+
+@pytest.mark.parametrize("field, bad, single, batched", [
+    ("A", np.eye(3), "A: expected (2, 2), got (3, 3)", "A: expected (4, 2, 2), got (4, 3, 3)"),
+    ("B", np.ones(2), "B: expected (2, m), got (2,)", "B: expected (4, 2, m), got (4, 2)"),
+    ("B", np.ones((3, 3)), "B: expected (2, m), got (3, 3)", "B: expected (4, 2, m), got (4, 3, 3)"),
+    ("x_ref", np.zeros(3), "x_ref: expected (2,), got (3,)", "x_ref: expected (4, 2), got (4, 3)"),
+])
+def test_one_shape_rule_for_a_model_and_a_batch(field, bad, single, batched):
+    """AffineModel and ModelBatch share one validator: the same bad array is rejected by both (the
+    batch's message carries its leading axis T = 4)."""
+    i = ("A", "B", "c", "x_ref").index(field)
+    args = list(_GOOD)
+    args[i] = bad
+    with pytest.raises(ShapeError, match=re.escape(f"AffineModel.{single}")):
+        AffineModel(*args)
+    batch = [np.stack([a] * 4) for a in args]
+    with pytest.raises(ShapeError, match=re.escape(f"ModelBatch.{batched}")):
+        ModelBatch(*batch)
+    model = AffineModel(*_GOOD)   # the good shapes pass both
+    assert ModelBatch.from_models([model] * 4).model(3).to_dict() == model.to_dict()
+
+
+def test_model_batch_needs_a_batch_axis():
+    with pytest.raises(ShapeError, match=re.escape("ModelBatch.c: expected (T, n), got (2,)")):
+        ModelBatch(*_GOOD)
+    with pytest.raises(ShapeError, match="ModelBatch.x_ref"):
+        ModelBatch(np.zeros((3, 2, 2)), np.zeros((3, 2, 1)), np.zeros((3, 2)), np.zeros((2, 2)))
 
 
 def test_batched_lp_against_highs_small():
@@ -277,12 +311,7 @@ def _simulate_exit(box: Box, model: AffineModel, U: np.ndarray, x0: np.ndarray, 
     facet = np.full(len(x), -1)
     other_violation = np.zeros(len(x))
     for s in range(steps):
-        xa = x[alive]
-        k1 = rhs(xa)
-        k2 = rhs(xa + 0.5 * dt * k1)
-        k3 = rhs(xa + 0.5 * dt * k2)
-        k4 = rhs(xa + dt * k3)
-        xa = xa + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        xa = rk4(rhs, x[alive], dt)
         x[alive] = xa
         viol = np.stack([box.lo - xa, xa - box.hi], axis=-1).reshape(len(xa), -1)  # facet order 2d+side
         out = np.any(viol > 0, axis=1)
@@ -361,7 +390,7 @@ def test_case_study_true_closed_loop_agreement():
         fractions[name] = chk.ok.mean()
     assert fractions["balanced"] >= 0.95
     assert fractions["remainder"] == 1.0  # the remainder margin makes the certificate a proof for the truth
-    assert fractions["max_exit"] < 0.8  # riding the side constraints leaks (DESIGN §5)
+    assert fractions["max_exit"] < 0.8  # riding the side constraints leaks (docs/ARCHITECTURE.md §4.4, §7.1)
 
 
 def test_reachability_map_tool_runs(tmp_path, capsys):

@@ -41,26 +41,26 @@ def scenario() -> Scenario:
 
 #: (pose, observed, (tile, mode, tile_blind), applied command) per step k = 0..4; step 4 is in the target ball.
 STEPS = [
-    ([-3.0, -3.0], True, ("a", "excite", False), [1.0, 1.0]),
-    ([0.0, 0.0], False, ("b", "open_loop", True), [2.0, 2.0]),
-    ([0.5, 0.5], False, ("b", "open_loop", True), [2.0, 2.0]),
-    ([2.0, 2.0], True, ("c", "reach", False), [1.0, 1.0]),
-    ([2.9, 3.05], True, ("c", "final", False), [0.0, 0.0]),
+    ([-3.0, -3.0], True, (10, "excite", False), [1.0, 1.0]),
+    ([0.0, 0.0], False, (11, "open_loop", True), [2.0, 2.0]),
+    ([0.5, 0.5], False, (11, "open_loop", True), [2.0, 2.0]),
+    ([2.0, 2.0], True, (12, "reach", False), [1.0, 1.0]),
+    ([2.9, 3.05], True, (12, "final", False), [0.0, 0.0]),
 ]
 
 EXPECTED_CSV = (
     "t,x1,x2,u1,u2,observed,tile,mode\n"
-    "0.0,-3.0,-3.0,1.0,1.0,1,a,excite\n"
-    "0.05,0.0,0.0,2.0,2.0,0,b,open_loop\n"
-    "0.1,0.5,0.5,2.0,2.0,0,b,open_loop\n"
-    "0.15,2.0,2.0,1.0,1.0,1,c,reach\n"
-    "0.2,2.9,3.05,0.0,0.0,1,c,final\n")
+    "0.0,-3.0,-3.0,1.0,1.0,1,10,excite\n"
+    "0.05,0.0,0.0,2.0,2.0,0,11,open_loop\n"
+    "0.1,0.5,0.5,2.0,2.0,0,11,open_loop\n"
+    "0.15,2.0,2.0,1.0,1.0,1,12,reach\n"
+    "0.2,2.9,3.05,0.0,0.0,1,12,final\n")
 
 STATUSES = [
-    {"node": "ssp_planner", "level": "ok", "message": "replanned from tile c", "event": "replanned",
+    {"node": "ssp_planner", "level": "ok", "message": "replanned from tile 12", "event": "replanned",
      "stamp_ns": 3 * DT},
-    {"node": "controller", "level": "warn", "message": "left b through x-", "event": "unintended_transition",
-     "stamp_ns": 3 * DT, "tile": "b"},
+    {"node": "controller", "level": "warn", "message": "left 11 through x-", "event": "unintended_transition",
+     "stamp_ns": 3 * DT, "tile": 11},
     {"node": "identification", "level": "error", "message": "fit residual high", "stamp_ns": 3 * DT},
 ]
 
@@ -89,7 +89,7 @@ def test_success_metrics_trajectory_and_events(scenario, tmp_path):
     assert m["traversal_time_s"] == 0.2
     assert m["blind_time_s"] == 0.1 and m["blind_steps"] == 2
     assert m["blind_tiles_entered"] == 1 and m["blind_tiles_entered_source"] == "controller_state"
-    assert m["tiles_visited"] == ["a", "b", "c"]
+    assert m["tiles_visited"] == [10, 11, 12]
     assert m["replans"] == 1 and m["unintended_transitions"] == 1 and m["status_errors"] == 1
     assert m["final_error_m"] == pytest.approx(math.hypot(0.1, 0.05))
     assert m["steps"] == 5 and m["trajectory_rows"] == 5 and m["sim_time_s"] == 0.2
@@ -105,7 +105,7 @@ def test_success_metrics_trajectory_and_events(scenario, tmp_path):
         ("mode_changed", 4 * DT), ("target_reached", 4 * DT), ("run_end_decided", 4 * DT),
         ("run_end", 4 * DT)]
     ev = read_events(tmp_path / "events.jsonl")
-    assert ev[3]["tile"] == "b" and ev[3]["blind"] is True and ev[3]["previous"] == "a"
+    assert ev[3]["tile"] == 11 and ev[3]["blind"] is True and ev[3]["previous"] == 10
     assert ev[5]["blind_for_s"] == pytest.approx(0.1)
     assert ev[9]["node"] == "identification" and ev[9]["message"] == "fit residual high"
 
@@ -234,7 +234,7 @@ def test_monitor_node_records_synthetic_run(scenario, tmp_path, ros_context):
     assert goal[0].pose.position.z == 1.0  # sim.altitude
     assert (tmp_path / "trajectory.csv").read_text() == EXPECTED_CSV
     assert m["result"] == "succeeded" and m["traversal_time_s"] == 0.2 and m["blind_time_s"] == 0.1
-    assert m["tiles_visited"] == ["a", "b", "c"] and m["replans"] == 1 and m["unintended_transitions"] == 1
+    assert m["tiles_visited"] == [10, 11, 12] and m["replans"] == 1 and m["unintended_transitions"] == 1
     assert m["rejected_messages"] == 1
     counts = read_bag_counts(tmp_path / "bag")
     for topic, n in sent.items():
@@ -257,7 +257,7 @@ def test_monitor_matching_late_still_gets_the_record_streams_once(scenario, tmp_
 
         def state(k):
             return encode_json("blind_planner/status", {"node": "controller", "kind": "controller_state",
-                                                        "stamp_ns": k * DT, "mode": "REACH", "tile": f"t{k}",
+                                                        "stamp_ns": k * DT, "mode": "REACH", "tile": 20 + k,
                                                         "tile_blind": False})
         for k in range(3):       # before any monitor exists
             state_pub.publish(state(k))
@@ -273,7 +273,7 @@ def test_monitor_matching_late_still_gets_the_record_streams_once(scenario, tmp_
         assert _spin_until(executor, lambda: monitor.received[topic] == 5, 10.0), monitor.received
         executor.spin_once(timeout_sec=0.3)
         assert monitor.received[topic] == 5 and monitor.received[monitor.resolve_topic_name(topics.STATUS)] == 1
-        assert tracker.tiles_visited == [f"t{k}" for k in range(5)] and tracker.replans == 1
+        assert tracker.tiles_visited == [20 + k for k in range(5)] and tracker.replans == 1
         monitor.close()
         tracker.close()
     finally:

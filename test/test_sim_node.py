@@ -24,6 +24,7 @@ from std_msgs.msg import String
 from blind_planner.cores.sim import VELOCITY_BANDWIDTH_RAD_S
 from blind_planner.models.true_dynamics import ControlAffineDynamics
 from blind_planner.nodes.common import STATUS_QOS
+from blind_planner.scenario.config import Scenario
 from blind_planner.topics import APPLIED_CMD, GROUND_TRUTH_ODOM, STATUS
 from msg_adapters import decode_json, input_to_twist, pose_to_state, stamp_to_ns, twist_to_input
 
@@ -120,6 +121,23 @@ def test_commands_follow_the_dynamics_and_clock_steps_one_period(node_processes,
     final = statuses(status)[-1]
     assert final["event"] == "max_sim_time" and final["finished"] and final["step"] == K
     assert final["clipped"] == 0 and final["rejected"] == 0 and final["level"] == "ok"
+
+
+@pytest.mark.timeout(120)
+def test_final_step_is_the_scenarios_max_steps(node_processes, ros_harness, tmp_path):  # noqa: F811
+    """max_sim_time not a multiple of the period: the node stops at Scenario.max_steps, the first step at
+    or after the limit, like the in-process loop and the run tracker (test_closed_loop)."""
+    raw = scenario(max_sim_time=2.4 * DT)
+    final_step = Scenario.from_dict(raw).max_steps
+    assert final_step == 3
+    node_processes(SIM, sim_params(tmp_path, raw))
+    h = ros_harness
+    status = h.record(STATUS, String, STATUS_QOS)
+    ctl, _ = run_lockstep(h, wobble, final_step)
+    assert h.spin_until(lambda: any(s.get("event") == "max_sim_time" for s in statuses(status)), 10)
+    h.spin_for(0.3)
+    assert list(ctl.poses) == [k * PERIOD_NS for k in range(final_step + 1)]
+    assert statuses(status)[-1]["step"] == final_step
 
 
 def nasty(stamp: int, x) -> tuple:

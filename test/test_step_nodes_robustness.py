@@ -15,6 +15,10 @@ pytestmark = pytest.mark.ros
 
 BAD_STRINGS = [
     String(data="{not json"),
+    # Hostile documents (issue 13 item 2): deep nesting used to raise RecursionError, 1e999 read as inf.
+    String(data="[" * 100_000),
+    String(data='{"schema": "blind_planner/tick", "version": 1, "data": {"stamp_ns": 0, "observed": true, '
+                '"abstraction_version": 0, "excitation_u": [1e999, 0.0], "policy_version": 0}}'),
     String(data='{"schema": "blind_planner/tick", "version": 99, "data": {}}'),
     String(data='{"schema": "blind_planner/tick", "version": 1, "data": {"observed": true}}'),
     String(data='{"schema": "blind_planner/tick", "version": 1, "data": {"stamp_ns": "zero"}}'),
@@ -82,6 +86,7 @@ def test_node_survives_malformed_messages(node, topics, expected, node_processes
     out = proc.output()
     for topic, count in expected.items():
         assert out.count(f"[{topic}]") >= count, (topic, out)
+    assert "levels deep" in out and "out of the float range" in out, out
     # Still working: a valid gate tick + pose drives the identification node to its own tick.
     if node == "identification":
         ticks = h.record("blind_planner/identification_tick", String)

@@ -1,4 +1,4 @@
-"""Stochastic transition system over tiles (paper §IV-B, eq. costUnobserved; DESIGN §7.7)."""
+"""Stochastic transition system over tiles (paper §IV-B, eq. costUnobserved; docs/ARCHITECTURE.md §9.7)."""
 
 import numpy as np
 import pytest

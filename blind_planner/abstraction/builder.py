@@ -2,14 +2,15 @@
 models (the identification node's algorithm, free of ROS).
 
 * Identified observed tiles: facet reachability under the identified model with the side/exit
-  margins and the within-tile nonlinear remainder (paper eqs. reachOriginal1-4, DESIGN §7.3);
+  margins and the within-tile nonlinear remainder (paper eqs. reachOriginal1-4, docs/ARCHITECTURE.md §9.3);
   certified facets weigh the exit-time bound (paper §III-C).
 * Unidentified observed tiles: predicted reachability from the Lipschitz bounds (paper eqs.
   reachableCondition / nonreachableCondition); certified facets weigh the worst-case time bound,
   uncertain ones the exploration weight (paper eq. uncertainWeights).
 * Blind tiles: nominal model and vertex inputs by the volume maximisation (paper eq.
-  bigOptimization), exit-facet probabilities (rollout of the executed schedule by default, the
-  paper's volume ratio kept alongside), time bound worst case over the certified set (DESIGN §7.8).
+  bigOptimization) with the exit margin ``risk.blind_exit_margin``, exit-facet probabilities
+  (rollout of the executed schedule by default, the paper's volume ratio kept alongside), time
+  bound worst case over the certified set (docs/ARCHITECTURE.md §9.8).
 
 Blind-tile results depend on the tile, the facet and Theta (the nearest identified tile's model and
 its distance). They are cached per (tile, facet) and re-solved only when the nearest identified
@@ -46,6 +47,23 @@ from blind_planner.scenario.config import Scenario
 
 #: A blind action is re-solved when its nearest identified tile is at most this fraction as far away.
 REFRESH_RATIO = 0.5
+#: Slack (m) on that distance test: a re-solve needs the reference closer than the ratio by more than
+#: this, so rounding in the distances alone never triggers one.
+REFRESH_TOL = 1e-9
+#: Relative slack on tile sizes when deciding that a facet is larger than the neighbour's entry facet
+#: (tile sizes are powers-of-two fractions of the coarse size; the slack absorbs their rounding).
+SIZE_RTOL = 1e-9
+
+#: Seed strides of the blind-tile Monte Carlo (:func:`blind_facet_seed`): each (tile, facet) gets its
+#: own stream, fixed by the ids alone, so a re-solve or a different build order draws the same
+#: samples. 31 * facet <= 31 * (2n - 1) < 7919 for n <= 128, so no two (tile, facet) pairs share a seed.
+SEED_TILE_STRIDE = 7919
+SEED_FACET_STRIDE = 31
+
+
+def blind_facet_seed(risk_seed: int, tile_id: int, facet: int) -> int:
+    """Seed of the Monte Carlo for ``(tile_id, facet)``: ``risk.seed + 7919 tile_id + 31 facet``."""
+    return int(risk_seed) + SEED_TILE_STRIDE * int(tile_id) + SEED_FACET_STRIDE * int(facet)
 
 
 @dataclass(frozen=True)
@@ -94,13 +112,14 @@ class AbstractionBuilder:
         self._blind_cache: dict[tuple[int, int], tuple] = {}
         self.stats = BuildStats()
         rp = scenario["reachability"]
-        self.exit_margin = float(rp["exit_margin"]) or 1e-3
+        self.exit_margin = float(rp["exit_margin"])   # > 0: validation rejects 0 (strict '>')
         self.side_margin = float(rp["side_margin"])
         self.bounds_reference = rp["bounds_reference"]
         rk = scenario["risk"]
         self.estimator = rk["estimator"]
         self.n_samples = int(rk["n_samples"])
         self.risk_seed = int(rk["seed"])
+        self.blind_exit_margin = float(rk["blind_exit_margin"])
         self.robust_schedule = rk["schedule"] == "robust"
         ex = scenario["exploration"]
         self.C_u, self.beta_u, self.p_prior = float(ex["C_u"]), float(ex["beta_u"]), float(ex["p_prior"])
@@ -229,7 +248,7 @@ class AbstractionBuilder:
         theirs = self.partition.box(nbr)
         axis = k // 2
         other = [d for d in range(self.partition.n) if d != axis]
-        return bool(np.any(mine.size[other] > theirs.size[other] * (1 + 1e-9)))
+        return bool(np.any(mine.size[other] > theirs.size[other] * (1 + SIZE_RTOL)))
 
     def _predicted_labels(self, tiles: list[int]):
         """Labels and worst-case exit-time bounds of unidentified observed tiles (paper §III-A)."""
@@ -276,7 +295,7 @@ class AbstractionBuilder:
             # refinement is never referred to by a stale id.
             # (A reference refined away lives on, re-centred, in its children: still the same model.)
             same_reference_model = cached is not None and self.models.get(cached[2], cached[3]) is cached[3]
-            if cached is not None and same_reference_model and dist > REFRESH_RATIO * cached[0] - 1e-9:
+            if cached is not None and same_reference_model and dist > REFRESH_RATIO * cached[0] - REFRESH_TOL:
                 solved = cached[1]
                 stats.blind_cached += 1
             else:
@@ -305,13 +324,13 @@ class AbstractionBuilder:
         from blind_planner.blind.nominal_model import select_nominal_model, worst_case_exit_time
 
         sol = select_nominal_model(box, k, theta, self.input_box, method="alternating",
-                                   side_margin=self.side_margin, exit_margin=max(self.exit_margin, 0.1))
+                                   side_margin=self.side_margin, exit_margin=self.blind_exit_margin)
         if not sol.admissible:
             return None
         T = worst_case_exit_time(box, k, sol)
         if not np.isfinite(T):
             return None
-        seed = self.risk_seed + 7919 * tile_id + 31 * k
+        seed = blind_facet_seed(self.risk_seed, tile_id, k)
         paper = exit_probability.paper_exit_probabilities(box, sol.vertex_inputs, theta, n_samples=self.n_samples,
                                                           seed=seed)
         if self.estimator == "paper":
@@ -345,4 +364,4 @@ class AbstractionBuilder:
         return {d: v / total for d, v in out.items()} if total > 0 else {FAILURE: 1.0}
 
 
-__all__ = ["AbstractionBuilder", "BuildStats", "entry_facet_index"]
+__all__ = ["AbstractionBuilder", "BuildStats", "blind_facet_seed", "entry_facet_index"]

@@ -12,10 +12,12 @@ action per neighbour (and those are uncertain, paper §III-C).
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from blind_planner.errors import MessageError
 from blind_planner.geometry.boxes import Box
 from blind_planner.models.affine import AffineModel
 
@@ -52,7 +54,7 @@ class BlindAction:
 
     facet: int
     successor: int                  # intended successor tile
-    time_bound: float               # s, worst case over the certified set (DESIGN §7.8)
+    time_bound: float               # s, worst case over the certified set (docs/ARCHITECTURE.md §9.8)
     nominal: AffineModel
     vertex_inputs: np.ndarray       # (2^n, m)
     outcomes: dict                  # successor tile id (int) or FAILURE -> probability (sums to 1)
@@ -172,3 +174,23 @@ class Policy:
                    {int(k): (float("inf") if v is None else float(v)) for k, v in d["values"].items()},
                    [int(r) for r in d["route"]], float(d.get("lambda", 1.0)),
                    None if d.get("goal") is None else [float(v) for v in d["goal"]])
+
+
+#: What ``from_dict`` raises on a structurally wrong document (missing keys, wrong types or shapes).
+_MALFORMED = (LookupError, TypeError, ValueError, AttributeError, ArithmeticError, RecursionError)
+
+
+def decode_document(cls: type[Abstraction] | type[Policy], data, topic: str = "") -> Abstraction | Policy:
+    """``cls.from_dict(data)`` for a document received on ``topic``: MessageError when it is malformed,
+    so that a node logs and drops it instead of dying on a KeyError or TypeError.
+
+    What is accepted must encode again as finite JSON (as every published document does): this
+    rejects numbers sent as strings such as ``"nan"``, which ``float()`` would take.
+    """
+    try:
+        doc = cls.from_dict(data)
+        json.dumps(doc.to_dict(), allow_nan=False)
+        return doc
+    except _MALFORMED as exc:
+        raise MessageError(f"malformed {cls.__name__} document: {type(exc).__name__}: {str(exc)[:200]}",
+                           topic) from None

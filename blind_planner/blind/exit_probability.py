@@ -1,4 +1,4 @@
-"""Exit-facet probabilities of a blind tile by Monte Carlo over Theta (paper §IV-A, DESIGN §7.6).
+"""Exit-facet probabilities of a blind tile by Monte Carlo over Theta (paper §IV-A, docs/ARCHITECTURE.md §9.6).
 
 Two estimators, both returning :class:`ExitProbabilities`:
 
@@ -6,7 +6,7 @@ Two estimators, both returning :class:`ExitProbabilities`:
   fraction of models, uniform over Theta, for which the vertex conditions of facet ``k`` hold with
   the fixed vertex inputs (paper eq. thetaReach^k). They certify the *state-feedback* law.
 * :func:`rollout_exit_probabilities` — beyond the paper: play the open-loop schedule actually
-  executed (open_loop.py) under every sampled model and count the facet crossed first (DESIGN §7.6:
+  executed (open_loop.py) under every sampled model and count the facet crossed first (docs/ARCHITECTURE.md §9.6:
   a blind tile is crossed open loop, which the paper's sets do not describe).
 
 Sampling: Theta is a product of Frobenius balls; each ball (dimension d) is sampled uniformly as
@@ -17,16 +17,32 @@ All randomness comes from ``np.random.default_rng(seed)``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 
-from blind_planner.blind.schedule import Leg, OpenLoopSchedule, build_schedule, expm_small
+from blind_planner.blind.schedule import (
+    CONTAINS_TOL,
+    MAX_SCHEDULE_TIME_S,
+    Leg,
+    OpenLoopSchedule,
+    build_schedule,
+    expm_small,
+)
 from blind_planner.errors import ShapeError
 from blind_planner.geometry.boxes import Box, incidence
 from blind_planner.models.affine import ModelSet
+from blind_planner.models.ode import rk4
 
 #: Two-sided 95 % normal quantile.
 Z95 = 1.959963984540054
+#: Integration steps per control period in the rollouts (exact flow, or RK4 with a remainder field);
+#: a crossing between two steps goes to the facet reached first by linear interpolation.
+ROLLOUT_SUBSTEPS = 4
+#: Default rollout time cap after ``t_start``: TIME_CAP_FACTOR times the remaining schedule, at least
+#: MIN_TIME_CAP_S; a sample still inside then is ``stuck`` (a slow exit counts as no exit).
+TIME_CAP_FACTOR = 3.0
+MIN_TIME_CAP_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -131,7 +147,7 @@ def paper_exit_probabilities(
 
     Renormalisation as in the paper ("if sum_k p_k < 1, the transition probabilities are normalized
     so that they sum to one"): ``p = raw / sum(raw)`` when ``0 < sum(raw) < 1``; ``p = raw`` when no
-    sample is certified for any facet (sum 0). DESIGN §7.6: unintended ``raw`` are nearly 0 by
+    sample is certified for any facet (sum 0). docs/ARCHITECTURE.md §9.6: unintended ``raw`` are nearly 0 by
     construction, so this hands all the uncertified mass to the intended facet; kept as the
     comparison baseline. ``ci_halfwidth`` is the Wilson half-width of ``raw`` scaled by the same
     factor (the sum is treated as fixed).
@@ -182,7 +198,7 @@ def rollout_first_exit(
     entry_state,
     t_start: float | None = None,
     time_cap: float | None = None,
-    substeps: int = 4,
+    substeps: int = ROLLOUT_SUBSTEPS,
     remainder=None,
     tail: str = "hold",
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -207,11 +223,11 @@ def rollout_first_exit(
     x0 = np.asarray(entry_state, dtype=float).reshape(-1)
     if x0.shape != (n,):
         raise ShapeError(f"entry_state: expected shape ({n},), got {x0.shape}")
-    if not box.contains(x0, tol=1e-6):
+    if not box.contains(x0, tol=CONTAINS_TOL):
         raise ValueError(f"entry_state {x0.tolist()} is not in the tile {box.bounds()}")
     t_start = schedule.t0 if t_start is None else float(t_start)
     if time_cap is None:
-        time_cap = max(3.0 * (schedule.end_time - t_start), 1.0)
+        time_cap = max(TIME_CAP_FACTOR * (schedule.end_time - t_start), MIN_TIME_CAP_S)
     t_end = t_start + float(time_cap)
     dt = schedule.dt
     h_nom = dt / max(1, int(substeps))
@@ -268,11 +284,7 @@ def rollout_first_exit(
                 Phi, Gam, gam = step_arrays(h)
                 xn = np.einsum("sij,sj->si", Phi, x) + Gam @ u + gam
             else:
-                k1 = _velocity(A_a, B_a, c_a, x_ref, x, u, remainder, idx)
-                k2 = _velocity(A_a, B_a, c_a, x_ref, x + 0.5 * h * k1, u, remainder, idx)
-                k3 = _velocity(A_a, B_a, c_a, x_ref, x + 0.5 * h * k2, u, remainder, idx)
-                k4 = _velocity(A_a, B_a, c_a, x_ref, x + h * k3, u, remainder, idx)
-                xn = x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+                xn = rk4(partial(_velocity, A_a, B_a, c_a, x_ref, u=u, remainder=remainder, idx=idx), x, h)
             g_new = xn @ normals.T - offsets
             out = np.any(g_new > 0, axis=1)
             if np.any(out):
@@ -305,22 +317,22 @@ def rollout_exit_probabilities(
     seed=0,
     t_start: float | None = None,
     time_cap: float | None = None,
-    substeps: int = 4,
+    substeps: int = ROLLOUT_SUBSTEPS,
     remainder: float = 0.0,
     tail: str = "hold",
     exit_facet: int | None = None,
     model=None,
     dt: float = 0.05,
-    max_time: float = 60.0,
+    max_time: float = MAX_SCHEDULE_TIME_S,
 ) -> ExitProbabilities:
-    """Exit probabilities of ``box`` under the open-loop schedule actually executed (DESIGN §7.6).
+    """Exit probabilities of ``box`` under the open-loop schedule actually executed (docs/ARCHITECTURE.md §9.6).
 
     ``schedule_or_vertex_inputs``: an :class:`OpenLoopSchedule` (``entry_state`` defaults to its
     nominal state at ``t_start``), or vertex inputs ``(2^n, m)``, from which a one-tile schedule is
     built with ``exit_facet``, ``model`` (default ``theta.center``), ``dt`` and ``max_time``
     (``entry_state`` then required). Models are sampled uniformly from Theta (seeded); with
     ``remainder > 0`` (m/s) each sample also gets a bounded smooth random velocity field
-    ``||d(x)|| <= remainder`` to stand for the within-tile nonlinearity (DESIGN §7.3). ``p = raw`` are
+    ``||d(x)|| <= remainder`` to stand for the within-tile nonlinearity (docs/ARCHITECTURE.md §9.3). ``p = raw`` are
     the fractions of samples leaving through each facet first (not renormalised); ``stuck`` is the
     fraction leaving none within the time cap, so ``sum(p) + stuck = 1``.
     """
@@ -367,10 +379,10 @@ def tile_rollout_probabilities(
     input_box: Box | None = None,
     entry_states=None,
     remainder: float = 0.0,
-    max_time: float = 60.0,
-    substeps: int = 4,
+    max_time: float = MAX_SCHEDULE_TIME_S,
+    substeps: int = ROLLOUT_SUBSTEPS,
 ) -> ExitProbabilities:
-    """Rollout probabilities of one blind action, pooled over entry states (DESIGN §7.6).
+    """Rollout probabilities of one blind action, pooled over entry states (docs/ARCHITECTURE.md §9.6).
 
     ``solution``: a :class:`~blind_planner.blind.nominal_model.NominalSolution` (its model and vertex
     inputs; ``robust`` re-chooses the inputs with :func:`open_loop.robust_vertex_inputs`, in

@@ -17,12 +17,12 @@ constraintsRadius). For every vertex ``j`` with ``w_j = v_j - x_ref`` and nomina
     side rows  i in W_j \\ {e}:  n_i^T vel_j + ||n_i|| rad_j <= -side_margin
     exit row:                    n_e^T vel_j - ||n_e|| rad_j >=  exit_margin
 
-Departures from the paper's text (DESIGN §7.1, §7.5):
+Departures from the paper's text (docs/ARCHITECTURE.md §9.1, §9.5):
 
 * The exit row uses ``||n_e||`` and ``c*`` (the paper prints ``||n_i||`` and ``c_0``).
 * Centred form: models are ``xdot = A (x - x_ref) + B u + c`` (models.py), so the conditions use
   ``v_j - x_ref`` where the paper writes ``v_j``, and the worst case of ``(A - Â) w_j`` is
-  ``eps ||w_j||`` with ``w_j`` the offset from the tile centre (DESIGN §7.2).
+  ``eps ||w_j||`` with ``w_j`` the offset from the tile centre (docs/ARCHITECTURE.md §9.2).
 * The strict ``>`` becomes ``>= exit_margin``; side rows get ``side_margin`` (m/s).
 * A phase-one LP (centre model, ``rho = 0``) detects infeasibility first; an infeasible action is
   marked inadmissible instead of letting the solver chase ``log rho -> -inf``.
@@ -68,6 +68,34 @@ _SOLVER_TIGHTEN = 1e-7
 _VERIFY_TOL = 1e-9
 #: Phase-one slack (m/s) above which rho > 0 is considered feasible.
 _PHASE_ONE_TOL = 1e-9
+#: Cap (m/s) on the phase-one slack variable, so that the LP stays bounded when no row binds.
+_PHASE_ONE_SLACK_CAP = 1e3
+#: An objective (sum d_k log rho_k) at least this close to 0 means the whole of Theta is certified.
+_FULL_VOLUME_TOL = 1e-9
+
+# Solver heuristics of the alternating method (they decide which local optimum is returned):
+#: default rounds of step C / step U;
+_ALTERNATING_MAX_ROUNDS = 20
+#: joint trust-region steps get this many convex solves per round, in total over all rounds;
+_JOINT_BUDGET_PER_ROUND = 4
+#: the joint steps stop when the trust-region scale (1 at the start) falls below this;
+_TRUST_MIN = 1e-3
+#: trust-region half-widths at scale 1: inputs by this fraction of the input box's largest span,
+#: C_B by this fraction of eps_B, rho_B by this absolute amount;
+_TRUST_U_FRACTION, _TRUST_CB_FRACTION, _TRUST_RHO_B = 0.1, 0.25, 0.25
+#: step U's trial values of rho_B: these fractions of the way up to the ball's cap, and one below.
+_RHO_B_UP_FRACTIONS = (0.1, 0.4, 1.0)
+_RHO_B_DOWN_FACTOR = 0.8
+
+# SLSQP (the paper's method):
+#: default iterations per start;
+_SLSQP_MAX_ITER = 300
+#: starts after the first: inputs perturbed by this standard deviation in units of the input span,
+#: rho drawn uniformly from this range;
+_SLSQP_START_SPREAD = 0.25
+_SLSQP_RHO_START = (0.05, 0.5)
+#: SLSQP's own stopping tolerance on the objective.
+_SLSQP_FTOL = 1e-10
 
 
 @dataclass(frozen=True)
@@ -169,7 +197,7 @@ def phase_one(
     side_margin: float = 0.0,
     exit_margin: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Phase one (DESIGN §7.5): max-slack vertex inputs for the centre model at ``rho = 0``.
+    """Phase one (docs/ARCHITECTURE.md §9.5): max-slack vertex inputs for the centre model at ``rho = 0``.
 
     Per vertex, the LP ``max s  s.t.  h_r^T (A* w_j + B* u_j + c*) + s <= -margin_r,  u_j in U``
     (the vertices decouple; all are solved as one block LP with HiGHS). Returns ``u`` ``(2^n, m)``
@@ -194,7 +222,7 @@ def phase_one(
     cost = np.zeros(nvar)
     cost[nv * m:] = -1.0
     bounds = [(float(input_box.lo[i]), float(input_box.hi[i])) for _ in range(nv) for i in range(m)]
-    bounds += [(None, 1e3)] * nv
+    bounds += [(None, _PHASE_ONE_SLACK_CAP)] * nv
     res = linprog(cost, A_ub=A_ub, b_ub=b_ub, bounds=bounds, method="highs")
     if res.status != 0:  # cannot happen for a non-empty input box (s is free below); keep it explicit
         raise RuntimeError(f"phase_one: HiGHS failed: {res.message}")
@@ -541,8 +569,8 @@ class _AlternatingSolver:
 def _rho_b_candidates(rho_B: float, cap: float) -> list[float]:
     """Trial values of rho_B for the search inside step U: the current value, steps toward the
     ball's cap (more volume in B) and a few below it (trading B volume for A / c volume)."""
-    up = [rho_B + (cap - rho_B) * f for f in (0.1, 0.4, 1.0)]
-    down = [rho_B * 0.8]
+    up = [rho_B + (cap - rho_B) * f for f in _RHO_B_UP_FRACTIONS]
+    down = [rho_B * _RHO_B_DOWN_FACTOR]
     return sorted({float(v) for v in up + down if 0.0 < v <= cap} | {float(rho_B)}, reverse=True)
 
 
@@ -566,7 +594,7 @@ def _solve_alternating(p: _Problem, U0: np.ndarray, max_iter: int, tol: float):
 
     U = U0
     trust = 1.0  # scale of the joint step's trust region
-    budget = 4 * max_iter  # convex solves in joint steps, over all rounds
+    budget = _JOINT_BUDGET_PER_ROUND * max_iter  # convex solves in joint steps, over all rounds
     for _ in range(max_iter):
         prev = best[0] if best is not None else float("-inf")
         res = solver.step_c(U)
@@ -592,11 +620,12 @@ def _solve_alternating(p: _Problem, U0: np.ndarray, max_iter: int, tol: float):
             # The blocks stall where C_B and u must move together: linearised joint steps in a trust
             # region (grown on success, halved on failure), every accepted point verified exactly.
             span = float(np.max(p.u_hi - p.u_lo))
-            while trust > 1e-3 and budget > 0:
+            while trust > _TRUST_MIN and budget > 0:
                 budget -= 1
                 before = best[0]
                 _, CA, CB, Cc, rho, U = best
-                res_j = solver.step_joint(CB, rho, U, 0.1 * span * trust, 0.25 * p.eps[1] * trust, 0.25 * trust)
+                res_j = solver.step_joint(CB, rho, U, _TRUST_U_FRACTION * span * trust,
+                                          _TRUST_CB_FRACTION * p.eps[1] * trust, _TRUST_RHO_B * trust)
                 if res_j is not None:
                     # The linearisation error is second order: re-optimise (C, rho) exactly for the
                     # proposed inputs (step C) rather than reject a slightly infeasible step.
@@ -760,8 +789,8 @@ def _solve_slsqp(p: _Problem, U0: np.ndarray, n_starts: int, seed: int, max_iter
     starts = [(U0, p.start_rho(U0))]
     span = p.u_hi - p.u_lo
     for _ in range(max(0, n_starts - 1)):
-        U = np.clip(U0 + rng.normal(scale=0.25, size=U0.shape) * span, p.u_lo, p.u_hi)
-        rho = np.where(p.active, rng.uniform(0.05, 0.5, size=3), 1.0)
+        U = np.clip(U0 + rng.normal(scale=_SLSQP_START_SPREAD, size=U0.shape) * span, p.u_lo, p.u_hi)
+        rho = np.where(p.active, rng.uniform(*_SLSQP_RHO_START, size=3), 1.0)
         starts.append((U, rho))
     best, n_fail, statuses = None, 0, []
     for U, rho in starts:
@@ -770,7 +799,7 @@ def _solve_slsqp(p: _Problem, U0: np.ndarray, n_starts: int, seed: int, max_iter
             warnings.simplefilter("ignore")
             res = minimize(fns.objective, z0, jac=True, method="SLSQP", bounds=fns.bounds(),
                            constraints=[{"type": "ineq", "fun": fns.cons, "jac": fns.cons_jac}],
-                           options={"maxiter": max_iter, "ftol": 1e-10})
+                           options={"maxiter": max_iter, "ftol": _SLSQP_FTOL})
         CA, CB, Cc, rho_s, U_s = fns.unpack(res.x)
         rho_s = p.repair(CA, CB, Cc, rho_s)
         U_s = np.clip(U_s, p.u_lo, p.u_hi)
@@ -783,7 +812,7 @@ def _solve_slsqp(p: _Problem, U0: np.ndarray, n_starts: int, seed: int, max_iter
         obj = p.objective(rho_s)
         if best is None or obj > best[0]:
             best = (obj, CA, CB, Cc, rho_s, U_s)
-        if best[0] >= -1e-9:  # the whole of Theta is certified: the other starts cannot do better
+        if best[0] >= -_FULL_VOLUME_TOL:  # the whole of Theta is certified: the other starts cannot do better
             break
     return best, n_fail, statuses
 
@@ -826,7 +855,7 @@ def select_nominal_model(
         raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
     k = _check_facet(box, exit_facet)
     if max_iter is None:
-        max_iter = 300 if method == "slsqp" else 20
+        max_iter = _SLSQP_MAX_ITER if method == "slsqp" else _ALTERNATING_MAX_ROUNDS
     t0 = time.perf_counter()
     p = _Problem(box, k, theta, input_box, side_margin, exit_margin)
     U0, s0 = phase_one(box, k, theta.center, input_box, side_margin + _SOLVER_TIGHTEN,
@@ -877,7 +906,7 @@ def exit_time_bound(box: Box, exit_facet: int, model: AffineModel, vertex_inputs
 
     ``c1 = min_j [n_e^T (A w_j + B u_j + c) - ||n_e|| (r_A ||w_j|| + r_B ||u_j|| + r_c)]`` is the
     worst exit speed over the ball of ``radii`` about ``model`` (paper's c1 with the parentheses
-    DESIGN §7.1 asks for). Under the piecewise-affine vertex law the closed-loop velocity is the
+    docs/ARCHITECTURE.md §9.1 asks for). Under the piecewise-affine vertex law the closed-loop velocity is the
     barycentric combination of the vertex velocities, so ``n_e^T xdot >= c1`` everywhere in the tile.
     ``inf`` when ``c1 <= 0``.
     """
@@ -894,7 +923,7 @@ def exit_time_bound(box: Box, exit_facet: int, model: AffineModel, vertex_inputs
 
 
 def worst_case_exit_time(box: Box, exit_facet: int, solution: NominalSolution) -> float:
-    """Time bound T of a blind tile's intended transition, worst case over Theta_reach (DESIGN §7.8).
+    """Time bound T of a blind tile's intended transition, worst case over Theta_reach (docs/ARCHITECTURE.md §9.8).
 
     ``inf`` for an inadmissible solution.
     """

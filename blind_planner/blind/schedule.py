@@ -1,4 +1,4 @@
-"""Open-loop input schedules across blind tiles (paper eq. openLoopcontroller, §IV; DESIGN §7.1, §7.6).
+"""Open-loop input schedules across blind tiles (paper eq. openLoopcontroller, §IV; docs/ARCHITECTURE.md §9.1, §9.6).
 
 Inside a blind tile no pose arrives, so the reach controller cannot run as state feedback. The
 paper precomputes the closed loop of the *nominal* model under the piecewise-affine vertex law
@@ -9,7 +9,7 @@ input trajectory open loop. This module does that for a whole sequence of blind 
   *sampled* closed loop: ``u_k = law(x_nom(t_k))`` held over ``[t_k, t_k + dt)``. The nominal states
   are exactly what that piecewise-constant schedule produces under the nominal models (not the
   continuous law of paper eq. openLoopcontroller, whose closed form also ignores simplex switching,
-  DESIGN §7.1).
+  docs/ARCHITECTURE.md §9.1).
 * Between samples the affine dynamics with a constant input are integrated exactly (matrix
   exponential of the augmented matrix), on ``substeps`` sub-intervals per period to detect facet
   crossings, each crossing time refined with Brent's method. The model switches to the next leg's
@@ -18,7 +18,7 @@ input trajectory open loop. This module does that for a whole sequence of blind 
   leg's exit facet (it then lies in the first observed tile, extrapolated with the last leg's model),
   or at ``max_time``; crossing any other facet stops it with ``completed=False``.
 
-Beyond the paper (DESIGN §7.6): :func:`robust_vertex_inputs` re-chooses the vertex inputs so that the
+Beyond the paper (docs/ARCHITECTURE.md §9.6): :func:`robust_vertex_inputs` re-chooses the vertex inputs so that the
 nominal path is pulled onto the exit facet's centre line (exponentially, rate ``gain``) and leaves
 as fast as the input bounds allow; ``build_schedule(..., robust=True)`` uses them.
 """
@@ -36,6 +36,29 @@ from blind_planner.models.affine import AffineModel
 
 #: A state is outside a facet when ``n^T x - offset`` exceeds this (m).
 _OUTSIDE_TOL = 1e-10
+#: Tolerance (m) for an entry state or a hand-over point to count as inside a leg's box: the
+#: controller's entry state is clipped into the box and crossing points carry Brent's error.
+CONTAINS_TOL = 1e-6
+#: Brent's tolerances on a facet-crossing time (s, relative).
+_CROSSING_XTOL_S, _CROSSING_RTOL = 1e-13, 1e-14
+
+#: Longest open-loop schedule (s): what the controller plays (cores.blind_route) and what the
+#: blind-tile rollouts replay (blind.exit_probability), so the two see the same schedule. A blind
+#: stretch longer than this is continued by RECOVER from the schedule's end state.
+MAX_SCHEDULE_TIME_S = 60.0
+#: Sub-intervals per control period on which :func:`build_schedule` looks for facet crossings (a
+#: double crossing inside one is missed; 2.5 ms at 20 Hz).
+SCHEDULE_SUBSTEPS = 20
+
+#: Robust vertex inputs (:func:`robust_vertex_inputs`, docs/ARCHITECTURE.md §4.7): the centring gain is
+#: searched in [0, ROBUST_MAX_GAIN] 1/s (at most a 0.5 s time constant toward the centre line) by
+#: ROBUST_GAIN_BISECTIONS bisection steps (resolution 2^-12 of the range), keeping every vertex's exit
+#: speed at least ROBUST_SPEED_FRACTION of the best at gain 0 (centring must not make the crossing
+#: much slower) and at least ROBUST_MIN_SPEED m/s (below it the paper's inputs are kept).
+ROBUST_MAX_GAIN = 2.0
+ROBUST_SPEED_FRACTION = 0.7
+ROBUST_MIN_SPEED = 0.1
+ROBUST_GAIN_BISECTIONS = 12
 
 
 @dataclass(frozen=True)
@@ -209,7 +232,7 @@ def propagate_constant_input(model: AffineModel, box: Box, x0, u, duration: floa
                     return float(normals[f] @ (expm_small(M * s) @ z)[:-1] - offsets[f])
 
                 g0 = gf(0.0)
-                s = 0.0 if g0 >= 0 else brentq(gf, 0.0, h, xtol=1e-13, rtol=1e-14)
+                s = 0.0 if g0 >= 0 else brentq(gf, 0.0, h, xtol=_CROSSING_XTOL_S, rtol=_CROSSING_RTOL)
                 if s < best_tau:
                     best_tau, best_f = s, int(f)
             x_cross = (expm_small(M * best_tau) @ z)[:-1]
@@ -224,7 +247,7 @@ def build_schedule(
     dt: float,
     max_time: float,
     t0: float = 0.0,
-    substeps: int = 20,
+    substeps: int = SCHEDULE_SUBSTEPS,
     robust: bool = False,
     input_box: Box | None = None,
     robust_options: dict | None = None,
@@ -247,7 +270,7 @@ def build_schedule(
     x = np.asarray(entry_state, dtype=float).reshape(-1)
     if x.shape != (legs[0].box.n,):
         raise ShapeError(f"entry_state: expected shape ({legs[0].box.n},), got {x.shape}")
-    if not legs[0].box.contains(x, tol=1e-6):
+    if not legs[0].box.contains(x, tol=CONTAINS_TOL):
         raise ValueError(f"entry_state {x.tolist()} is not in the first leg's box {legs[0].box.bounds()}")
     if robust:
         legs = robust_legs(legs, input_box, **(robust_options or {}))
@@ -290,7 +313,7 @@ def build_schedule(
                 message = f"returned to observation at t = {t_cross:.4f} s"
                 break
             nxt = legs[leg_i + 1]
-            if not nxt.box.contains(x_new, tol=1e-6):
+            if not nxt.box.contains(x_new, tol=CONTAINS_TOL):
                 raise ValueError(f"legs: leg {leg_i + 1} (tile {ids[leg_i + 1]}) does not contain the exit point "
                                  f"{x_new.tolist()} of leg {leg_i} through facet {facet}")
             leg_i += 1
@@ -308,7 +331,7 @@ def build_schedule(
 
 
 # --------------------------------------------------------------------------------------------------
-# Robust schedules (beyond the paper, DESIGN §7.6)
+# Robust schedules (beyond the paper, docs/ARCHITECTURE.md §9.6)
 # --------------------------------------------------------------------------------------------------
 
 
@@ -348,11 +371,11 @@ def robust_vertex_inputs(
     exit_facet: int,
     model: AffineModel,
     input_box,
-    max_gain: float = 2.0,
-    speed_fraction: float = 0.7,
-    min_speed: float = 0.1,
+    max_gain: float = ROBUST_MAX_GAIN,
+    speed_fraction: float = ROBUST_SPEED_FRACTION,
+    min_speed: float = ROBUST_MIN_SPEED,
 ) -> tuple[np.ndarray, float] | tuple[None, float]:
-    """Vertex inputs whose nominal closed loop centres on the exit facet's middle (DESIGN §7.6).
+    """Vertex inputs whose nominal closed loop centres on the exit facet's middle (docs/ARCHITECTURE.md §9.6).
 
     At vertex ``j`` the input maximises the exit speed ``n_e^T vel_j`` subject to the lateral
     velocity ``vel_{j,d} = -gain (v_{j,d} - centre_d)`` on every axis ``d`` other than the exit axis.
@@ -379,7 +402,7 @@ def robust_vertex_inputs(
     if hit is not None:
         return hit[0], float(max_gain)
     lo, hi, best = 0.0, float(max_gain), (U0, 0.0)
-    for _ in range(12):
+    for _ in range(ROBUST_GAIN_BISECTIONS):
         mid = 0.5 * (lo + hi)
         r = ok(mid)
         if r is not None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from blind_planner.abstraction.document import Abstraction, Policy
+from blind_planner.blind.schedule import MAX_SCHEDULE_TIME_S
 
 #: Longest nominal blind sequence followed (guards against policy cycles).
 MAX_LEGS = 64
@@ -59,7 +60,7 @@ def nominal_blind_legs(entry_state, abstraction: Abstraction, policy: Policy, la
 
 
 def build_blind_schedule(entry_state, abstraction: Abstraction, policy: Policy, dt: float, robust: bool = True,
-                         max_time: float = 60.0, input_box=None, last_observed_tile=None):
+                         max_time: float = MAX_SCHEDULE_TIME_S, input_box=None, last_observed_tile=None):
     """``(OpenLoopSchedule, expected first observed tile)`` or None when no blind sequence applies."""
     from blind_planner.blind.schedule import build_schedule
 

@@ -39,6 +39,11 @@ from blind_planner.geometry.boxes import Box, interpolate_vertex_values
 from blind_planner.models.affine import AffineModel
 from blind_planner.scenario.config import Scenario
 
+#: Gain (1/s) of the final approach: the input makes the identified model's ``xdot`` closest to
+#: ``gain (goal - x)`` (bounded least squares, so the input box still holds). A 0.5 s time constant
+#: brings the robot from across a 1 m target tile into the tolerance ball in about a second.
+FINAL_APPROACH_GAIN = 2.0
+
 
 class Mode(enum.Enum):
     IDENTIFY = "IDENTIFY"
@@ -75,7 +80,7 @@ def bounded_least_squares_input(model: AffineModel, x, desired_xdot, input_box: 
 class ControllerCore:
     """Stateful per-step controller; deterministic given the same inputs."""
 
-    def __init__(self, scenario: Scenario, final_gain: float = 2.0):
+    def __init__(self, scenario: Scenario, final_gain: float = FINAL_APPROACH_GAIN):
         self.scenario = scenario
         self.input_box = scenario.input_box
         self.target = scenario.target

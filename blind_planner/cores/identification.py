@@ -46,6 +46,11 @@ from blind_planner.scenario.goals import GoalSchedule, ScheduledGoal
 
 #: Core events the identification node publishes as status (the rest stay in the in-process record).
 STATUS_EVENTS = ("tile_identified", "abstraction", "goal_applied")
+#: The cyclic excitation after the probes is this fraction of ``identification.excitation_amplitude``
+#: (docs/ARCHITECTURE.md §4.3: 1 m/s probes, then a +-0.5 m/s cycle): the probes make (B, c) identifiable;
+#: the cycle only adds spread for the condition number, and a smaller one keeps the robot nearer the
+#: tile centre against the drift.
+CYCLIC_EXCITATION_FRACTION = 0.5
 
 
 @dataclass
@@ -99,7 +104,7 @@ class IdentificationCore:
     def _start_identifier(self, tile: int) -> None:
         box = self.builder.partition.box(tile)
         self.identifier = OnlineIdentifier(box, self.s.input_box, self.dt, prior=self.builder.prior_for(tile),
-                                           excitation_amplitude=0.5 * self.excitation_amplitude,
+                                           excitation_amplitude=CYCLIC_EXCITATION_FRACTION * self.excitation_amplitude,
                                            min_samples=self.min_samples, max_condition=self.max_condition)
         self.identifier_tile = tile
 

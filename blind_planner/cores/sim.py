@@ -34,6 +34,7 @@ import sympy
 
 from blind_planner.errors import ConfigError, ShapeError
 from blind_planner.geometry.boxes import Box
+from blind_planner.models.ode import rk4
 from blind_planner.models.true_dynamics import ControlAffineDynamics
 
 #: Largest RK4 substep in kinematic mode (s); 0.05 s control steps get 10 substeps.
@@ -72,21 +73,12 @@ def rk4_integrate(field: VelocityField, x0: Sequence[float], u: Sequence[float],
                   substeps: int) -> np.ndarray:
     """Integrate ``xdot = field(x, u)`` (u held constant) over ``duration`` s with ``substeps`` RK4 steps.
 
-    Returns the final state ``(n,)``. Pure Python floats, so the result is bit-reproducible.
+    The package's one RK4 (:func:`blind_planner.models.ode.rk4`); the field sees plain Python floats.
+    Returns the final state ``(n,)``, bit-reproducible.
     """
-    if substeps < 1:
-        raise ValueError(f"rk4_integrate: substeps must be >= 1, got {substeps}")
-    h = duration / substeps
-    x = [float(v) for v in x0]
     u = tuple(float(v) for v in u)
-    n = len(x)
-    for _ in range(substeps):
-        k1 = field(x, u)
-        k2 = field([x[i] + 0.5 * h * k1[i] for i in range(n)], u)
-        k3 = field([x[i] + 0.5 * h * k2[i] for i in range(n)], u)
-        k4 = field([x[i] + h * k3[i] for i in range(n)], u)
-        x = [x[i] + (h / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]) for i in range(n)]
-    return np.array(x, dtype=float)
+    return rk4(lambda x: np.array(field(x.tolist(), u), dtype=float), np.array(x0, dtype=float), duration,
+               substeps)
 
 
 def kinematic_substeps(dt: float) -> int:

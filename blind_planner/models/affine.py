@@ -4,7 +4,7 @@ A local model is written about a reference point ``x_ref`` (normally its tile's 
 
     xdot = A (x - x_ref) + B u + c                                   (paper eq. approximateDynamics)
 
-so ``c`` is the drift *at the tile centre*, not the intercept at the origin. DESIGN.md §7.2: the
+so ``c`` is the drift *at the tile centre*, not the intercept at the origin. docs/ARCHITECTURE.md §9.2: the
 paper's intercept form makes eps_c grow with ||x|| (the ``L_df d ||x_l'||`` term); the centred form
 gives ``eps_c = 1/2 L_df d^2`` (see :func:`lipschitz_radii`). ``mode="paper"`` keeps the paper's
 bound for comparison.
@@ -21,6 +21,36 @@ import numpy as np
 
 from blind_planner.errors import ShapeError
 
+#: The arrays of an affine model (and of a batch of them), in constructor order.
+AFFINE_FIELDS = ("A", "B", "c", "x_ref")
+
+
+def affine_arrays(owner: str, A, B, c, x_ref, batched: bool = False) -> tuple[np.ndarray, ...]:
+    """``(A, B, c, x_ref)`` as float arrays, shapes checked: the one rule for a model and a batch.
+
+    One model (``batched=False``): ``A`` (n, n), ``B`` (n, m), ``c`` (n,), ``x_ref`` (n,), with ``c``
+    and ``x_ref`` flattened first. A batch (:class:`~blind_planner.reach.facet.ModelBatch`): the same
+    with a leading axis T on all four. Raises ShapeError naming ``owner.<field>`` and both shapes.
+    """
+    A, B, c, x_ref = (np.asarray(v, dtype=float) for v in (A, B, c, x_ref))
+    if not batched:
+        c, x_ref = c.reshape(-1), x_ref.reshape(-1)
+    elif c.ndim != 2:
+        raise ShapeError(f"{owner}.c: expected (T, n), got {c.shape}")
+    lead, n = c.shape[:-1], c.shape[-1]
+
+    def expected(*dims) -> str:
+        parts = [str(d) for d in (*lead, *dims)]
+        return f"({parts[0]},)" if len(parts) == 1 else f"({', '.join(parts)})"
+
+    if A.shape != (*lead, n, n):
+        raise ShapeError(f"{owner}.A: expected {expected(n, n)}, got {A.shape}")
+    if B.ndim != len(lead) + 2 or B.shape[:-1] != (*lead, n):
+        raise ShapeError(f"{owner}.B: expected {expected(n, 'm')}, got {B.shape}")
+    if x_ref.shape != (*lead, n):
+        raise ShapeError(f"{owner}.x_ref: expected {expected(n)}, got {x_ref.shape}")
+    return A, B, c, x_ref
+
 
 @dataclass(frozen=True)
 class AffineModel:
@@ -32,18 +62,7 @@ class AffineModel:
     x_ref: np.ndarray
 
     def __post_init__(self) -> None:
-        A = np.asarray(self.A, dtype=float)
-        B = np.asarray(self.B, dtype=float)
-        c = np.asarray(self.c, dtype=float).reshape(-1)
-        x_ref = np.asarray(self.x_ref, dtype=float).reshape(-1)
-        n = c.shape[0]
-        if A.shape != (n, n):
-            raise ShapeError(f"AffineModel.A: expected ({n}, {n}), got {A.shape}")
-        if B.ndim != 2 or B.shape[0] != n:
-            raise ShapeError(f"AffineModel.B: expected ({n}, m), got {B.shape}")
-        if x_ref.shape != (n,):
-            raise ShapeError(f"AffineModel.x_ref: expected ({n},), got {x_ref.shape}")
-        for name, value in (("A", A), ("B", B), ("c", c), ("x_ref", x_ref)):
+        for name, value in zip(AFFINE_FIELDS, affine_arrays("AffineModel", self.A, self.B, self.c, self.x_ref)):
             object.__setattr__(self, name, value)
 
     @property
@@ -108,7 +127,7 @@ def lipschitz_radii(
 
     Paper eq. dynamicsBounds: ``eps_A = L_df d``, ``eps_B = L_g d`` with ``d = ||x_to - x_from||``.
     ``mode="paper"``: ``eps_c = 1/2 L_df d^2 + L_df d ||x_to||`` (intercept form).
-    ``mode="centered"`` (default, DESIGN §7.2): ``eps_c = 1/2 L_df d^2``, valid for the centred
+    ``mode="centered"`` (default, docs/ARCHITECTURE.md §9.2): ``eps_c = 1/2 L_df d^2``, valid for the centred
     form when the predicted centre drift is ``c_from + A_from (x_to - x_from)``.
     """
     x_from = np.asarray(x_from, dtype=float)
@@ -134,7 +153,7 @@ def predicted_model_set(
 
 
 def within_tile_remainder(L_df: float, L_g: float, half_diagonal: float, u_norm_max: float) -> float:
-    """Bound on |true xdot - affine model| inside a tile (DESIGN §7.3), in state units per second.
+    """Bound on |true xdot - affine model| inside a tile (docs/ARCHITECTURE.md §9.3), in state units per second.
 
     Taylor remainder of f about the centre plus the variation of g over the tile times ||u||:
     ``1/2 L_df r^2 + L_g r ||u||_max`` with ``r`` the tile's half-diagonal.

@@ -1,4 +1,4 @@
-"""Local affine identification in an observed tile (paper §III-A; DESIGN §4 "Identification").
+"""Local affine identification in an observed tile (paper §III-A; docs/ARCHITECTURE.md §4.3).
 
 The robot sends a piecewise-constant command ``u_k`` on ``[t_k, t_k + dt)`` and its pose is measured
 at the ``t_k``. Samples ``(x, u, xdot)`` come from finite differences paired with the *midpoint*
@@ -40,6 +40,28 @@ DEFAULT_PRIOR_WEIGHT_A = 0.05**2
 
 #: Default relative tolerance on the sampling period when pairing consecutive poses.
 DEFAULT_DT_RTOL = 0.05
+
+# Defaults of OnlineIdentifier (docs/ARCHITECTURE.md §4.3); the identification core passes min_samples,
+# max_condition and the excitation amplitude from the scenario and uses these for the rest.
+#: Largest condition number of the column-scaled regressor for a usable fit.
+DEFAULT_MAX_CONDITION = 1e3
+#: Largest residual RMS (m/s) for a usable fit: above it the tile is not affine enough to certify.
+DEFAULT_MAX_RESIDUAL = 0.05
+#: Probe on one new input axis per step 1..m (input units, m/s): a fifth of the case study's 5 m/s
+#: bound, a clear signal for a column of B within one period that does not throw the robot far.
+DEFAULT_PROBE_AMPLITUDE = 1.0
+#: Amplitude (m/s) of the cyclic excitation after the probes.
+DEFAULT_EXCITATION_AMPLITUDE = 0.5
+#: Centring velocity ``gain * (x_ref - x)`` (1/s) and its speed cap (m/s): pulls the robot back toward
+#: the tile centre within a few steps (0.33 s time constant) and leaves input authority for the probes.
+DEFAULT_CENTERING_GAIN = 3.0
+DEFAULT_MAX_CENTERING_SPEED = 1.0
+#: Weak ridge (per sample mean) of the control model's B and c toward the prior (or zero): fixes the
+#: input directions not yet probed without overriding the data.
+DEFAULT_CONTROL_PRIOR_WEIGHT = 1e-3
+#: Tikhonov weight toward the anchor input in :func:`drift_cancelling_input`: only breaks ties when
+#: ``B`` is rank deficient.
+ANCHOR_WEIGHT = 1e-9
 
 
 # ---------------------------------------------------------------------------------------- samples
@@ -292,7 +314,7 @@ def excitation_inputs(base_u, input_box: Box, k: int, amplitude: float) -> np.nd
 
 
 def drift_cancelling_input(
-    model: AffineModel, x, input_box: Box, target_velocity=None, anchor=None, anchor_weight: float = 1e-9
+    model: AffineModel, x, input_box: Box, target_velocity=None, anchor=None, anchor_weight: float = ANCHOR_WEIGHT
 ) -> np.ndarray:
     """Input in ``input_box`` whose predicted ``xdot`` at ``x`` is closest to ``target_velocity`` (default 0).
 
@@ -360,13 +382,13 @@ class OnlineIdentifier:
         x_ref=None,
         prior_weight_A: float = DEFAULT_PRIOR_WEIGHT_A,
         min_samples: int | None = None,
-        max_condition: float = 1e3,
-        max_residual: float = 0.05,
-        probe_amplitude: float = 1.0,
-        excitation_amplitude: float = 0.5,
-        centering_gain: float = 3.0,
-        max_centering_speed: float = 1.0,
-        control_prior_weight: float = 1e-3,
+        max_condition: float = DEFAULT_MAX_CONDITION,
+        max_residual: float = DEFAULT_MAX_RESIDUAL,
+        probe_amplitude: float = DEFAULT_PROBE_AMPLITUDE,
+        excitation_amplitude: float = DEFAULT_EXCITATION_AMPLITUDE,
+        centering_gain: float = DEFAULT_CENTERING_GAIN,
+        max_centering_speed: float = DEFAULT_MAX_CENTERING_SPEED,
+        control_prior_weight: float = DEFAULT_CONTROL_PRIOR_WEIGHT,
         dt_rel_tol: float = DEFAULT_DT_RTOL,
     ):
         if not dt > 0:

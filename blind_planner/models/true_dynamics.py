@@ -1,8 +1,9 @@
 """True control-affine dynamics ``xdot = f(x) + g(x) u`` (paper eq. dynamics).
 
 Only the simulator and the tests that check against the truth use this module: the planner never
-sees f or g. Expressions are parsed with sympy under a whitelist of symbols and functions (never
-Python ``eval``), then compiled to vectorised numpy functions.
+sees f or g. Expressions are parsed by :mod:`blind_planner.models.expressions` (a whitelisting walker
+over Python's ``ast``; no string ever reaches sympy's parser or ``eval``), then compiled to
+vectorised numpy functions.
 """
 
 from __future__ import annotations
@@ -12,61 +13,22 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import sympy
-from sympy.parsing.sympy_parser import parse_expr, standard_transformations
 
 from blind_planner.errors import ConfigError, ShapeError
-
-#: Functions allowed in dynamics expressions.
-ALLOWED_FUNCTIONS = {
-    "sin": sympy.sin, "cos": sympy.cos, "tan": sympy.tan, "exp": sympy.exp, "log": sympy.log,
-    "sqrt": sympy.sqrt, "tanh": sympy.tanh, "atan": sympy.atan, "Abs": sympy.Abs, "abs": sympy.Abs,
-    "pi": sympy.pi,
-}
+from blind_planner.models.expressions import parse_expression
 
 #: The paper's case study (section V, eq. dynamicsDrone).
 CASE_STUDY_F = ["-0.5*sin(0.1*x1 - 0.2*x2) - 4.5", "-0.2*sin(0.3*x1 - 0.1*x2) - 4.5"]
 CASE_STUDY_G = [["1 + 0.02*x1", "0.02*x2"], ["0.02*x1", "-1 + 0.02*x2"]]
+
+#: Most grid points at which a scenario's dynamics are checked to be finite on the workspace.
+FINITE_CHECK_POINTS = 1200
 
 #: Named presets accepted by the scenario key ``dynamics``.
 PRESETS = {
     "case_study": {"f": CASE_STUDY_F, "g": CASE_STUDY_G},
     "single_integrator_2d": {"f": ["0", "0"], "g": [["1", "0"], ["0", "1"]]},
 }
-
-
-def parse_expression(text, n: int, key_path: str) -> sympy.Expr:
-    """Parse one expression in ``x1..xn`` with the whitelist; raise ConfigError naming ``key_path``."""
-    if isinstance(text, (int, float)) and not isinstance(text, bool):
-        return sympy.Float(text)
-    if not isinstance(text, str):
-        raise ConfigError(key_path, f"expected an expression string, got {type(text).__name__}")
-    symbols = {f"x{i + 1}": sympy.Symbol(f"x{i + 1}", real=True) for i in range(n)}
-    local = dict(ALLOWED_FUNCTIONS)
-    local.update(symbols)
-    if "__" in text or any(ch in text for ch in ";'\"`[]{}\\"):
-        raise ConfigError(key_path, f"unparsable expression {text!r}: forbidden characters")
-    try:
-        expr = parse_expr(text, local_dict=local, global_dict={"__builtins__": {}, **_sympy_atoms()},
-                          transformations=standard_transformations, evaluate=True)
-    except Exception as exc:  # sympy raises many types (SyntaxError, TokenError, TypeError...)
-        raise ConfigError(key_path, f"unparsable expression {text!r}: {exc}") from None
-    if not isinstance(expr, sympy.Expr):
-        raise ConfigError(key_path, f"unparsable expression {text!r}: not a scalar expression")
-    unknown = {s.name for s in expr.free_symbols} - set(symbols)
-    if unknown:
-        raise ConfigError(key_path, f"expression {text!r} uses unknown symbols {sorted(unknown)}; "
-                                    f"allowed are x1..x{n}")
-    bad = {type(f).__name__ for f in expr.atoms(sympy.Function)} - {
-        type(f(sympy.Symbol("t"))).__name__ for f in ALLOWED_FUNCTIONS.values() if callable(f)}
-    if bad:
-        raise ConfigError(key_path, f"expression {text!r} uses functions {sorted(bad)} that are not allowed")
-    return expr
-
-
-def _sympy_atoms() -> dict:
-    """Names sympy's parser needs to build numbers and basic operations (no builtins)."""
-    return {"Integer": sympy.Integer, "Float": sympy.Float, "Rational": sympy.Rational,
-            "Symbol": sympy.Symbol}
 
 
 @dataclass
@@ -144,6 +106,29 @@ class ControlAffineDynamics:
         """``f(x) + g(x) u`` for ``x`` ``(..., n)``, ``u`` ``(..., m)``."""
         u = np.asarray(u, dtype=float)
         return self.f(x) + np.einsum("...ij,...j->...i", self.g(x), u)
+
+    def first_nonfinite(self, workspace: np.ndarray, key_path: str = "dynamics") -> tuple[str, str] | None:
+        """``(key path, reason)`` where f or g is not finite on a grid over ``workspace`` (``(n, 2)``), or None.
+
+        A sampled check (grid of :data:`FINITE_CHECK_POINTS` points at most, corners included): it
+        catches ``sqrt(x1 - 100)`` or ``1/(x1 - 0.5)`` on a workspace that contains such points on
+        the grid before any process starts, not every singularity.
+        """
+        workspace = np.asarray(workspace, dtype=float)
+        # 2^k + 1 points per axis: the centre, quarters, eighths... of the workspace are on the grid.
+        per_axis = 2 ** max(1, int(np.log2(max(FINITE_CHECK_POINTS ** (1.0 / self.n) - 1, 2)))) + 1
+        axes = [np.linspace(lo, hi, per_axis) for lo, hi in workspace]
+        x = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, self.n)
+        with np.errstate(all="ignore"):
+            f, g = self.f(x), self.g(x)
+        for name, values in (("f", f), ("g", g)):
+            bad = ~np.isfinite(values)
+            if np.any(bad):
+                point, *entry = np.argwhere(bad)[0]
+                where = "".join(f"[{i}]" for i in entry)
+                return (f"{key_path}.{name}{where}", f"not finite at x = {x[point].round(6).tolist()} "
+                        f"(inside the workspace)")
+        return None
 
     def as_strings(self) -> dict:
         return {"f": [str(e) for e in self.f_exprs], "g": [[str(e) for e in r] for r in self.g_exprs]}

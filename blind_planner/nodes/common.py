@@ -103,6 +103,12 @@ def run_node(factory: Callable[[], Node], args=None) -> int:
     except BlindPlannerError as exc:
         print(f"[{getattr(node, 'get_name', lambda: 'node')()}] error: {exc}", file=sys.stderr, flush=True)
         code = 2
+    except Exception:
+        # A shutdown that races a callback (rclpy taking a message from a subscription the shutdown
+        # is tearing down raises RuntimeError from take_message) is still a clean stop; an
+        # exception while the context is up is a bug and ends the process with its traceback.
+        if rclpy.ok():
+            raise
     finally:
         if node is not None:
             node.destroy_node()

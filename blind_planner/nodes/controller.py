@@ -16,10 +16,11 @@ from std_msgs.msg import String
 
 from blind_planner.abstraction.document import Policy
 from blind_planner.cores.controller import ControllerCore, status_level
+from blind_planner.cores.lockstep import StepJoiner
 from blind_planner.nodes.common import LATCHED_QOS, RECORD_QOS, STEP_QOS, run_node
-from blind_planner.nodes.lockstep import StampBuffer, StepNode
+from blind_planner.nodes.lockstep import StepNode
 from blind_planner.topics import ABSTRACTION, CMD_VEL, CONTROLLER_STATE, IDENTIFICATION_TICK, PLANNER_TICK, POLICY, POSE
-from msg_adapters import encode_json, input_to_twist
+from msg_adapters import encode_controller_state, input_to_twist
 
 NODE_NAME = "controller"
 
@@ -29,8 +30,10 @@ class Controller(StepNode, Node):
         super().__init__(NODE_NAME)
         self.init_step_node()
         self.core = ControllerCore(self.scenario)
-        self.ident_ticks, self.plan_ticks = StampBuffer(), StampBuffer()
-        self.policies: dict[int, Policy] = {}
+        # step k: both ticks k, pose k if observed, and the abstraction and policy versions they name
+        self.joiner = StepJoiner(self.dt_ns, ("identification", "planner"), observed_from="identification",
+                                 documents={"abstraction": ("identification", "abstraction_version"),
+                                            "policy": ("planner", "policy_version")})
         self.cmd_pub = self.create_publisher(TwistStamped, CMD_VEL, STEP_QOS)
         self.state_pub = self.create_publisher(String, CONTROLLER_STATE, RECORD_QOS)
         self.create_subscription(String, IDENTIFICATION_TICK, self._on_ident_tick, STEP_QOS)
@@ -40,48 +43,30 @@ class Controller(StepNode, Node):
         self.create_subscription(String, POLICY, self._on_policy, LATCHED_QOS)
 
     def _on_ident_tick(self, msg: String) -> None:
-        d = self.decode_tick(msg, IDENTIFICATION_TICK, ("observed", "abstraction_version", "excitation_u"))
-        if d is not None and int(d["stamp_ns"]) >= self.next_stamp:
-            self.ident_ticks.put(int(d["stamp_ns"]), d)
-            self._advance()
+        # a repeat is answered once, on the planner tick that follows it
+        self.feed_tick("identification", self.decode_tick(msg, IDENTIFICATION_TICK,
+                                                          ("observed", "abstraction_version", "excitation_u")))
 
     def _on_plan_tick(self, msg: String) -> None:
-        d = self.decode_tick(msg, PLANNER_TICK, ("policy_version",))
-        if d is None or self.resend(int(d["stamp_ns"]), self.cmd_pub):
-            return
-        self.plan_ticks.put(int(d["stamp_ns"]), d)
-        self._advance()
+        self.feed_tick("planner", self.decode_tick(msg, PLANNER_TICK, ("policy_version",)), self.cmd_pub)
 
     def _on_policy(self, msg: String) -> None:
-        if self.decode_versioned(msg, "blind_planner/policy", POLICY, Policy, self.policies):
+        if self.decode_versioned(msg, "blind_planner/policy", POLICY, Policy, "policy"):
             self._advance()
 
     def _advance(self) -> None:
-        while self.next_stamp in self.plan_ticks and self.next_stamp in self.ident_ticks:
-            stamp = self.next_stamp
-            itick, ptick = self.ident_ticks.get(stamp), self.plan_ticks.get(stamp)
-            observed = bool(itick["observed"])
-            if observed and stamp not in self.poses:
-                return
-            av, pv = int(itick["abstraction_version"]), int(ptick["policy_version"])
-            if (av and av not in self.abstractions) or (pv and pv not in self.policies):
-                return
-            abstraction = self.abstractions.get(av)
-            policy = self.policies.get(pv)
-            exc_u = itick.get("excitation_u")
-            x = self.poses.get(stamp) if observed else None
-            out = self.core.step(stamp, x, abstraction, policy, None if exc_u is None else np.asarray(exc_u, float))
+        for step in self.joiner.ready():
+            stamp = step.stamp
+            abstraction, policy = step.documents["abstraction"], step.documents["policy"]
+            exc_u = step.ticks["identification"].get("excitation_u")
+            out = self.core.step(stamp, step.pose, abstraction, policy,
+                                 None if exc_u is None else np.asarray(exc_u, float))
             cmd = input_to_twist(out.u, stamp)
             self.cmd_pub.publish(cmd)
-            self.repeats.put(stamp, [cmd])
-            self.state_pub.publish(encode_json("blind_planner/status", {
-                "kind": "controller_state", "node": NODE_NAME, "stamp_ns": stamp, "mode": out.mode.value,
-                "tile": out.tile, "tile_blind": bool(out.tile_blind)}))
+            self.state_pub.publish(encode_controller_state(NODE_NAME, stamp, out.mode.value, out.tile, out.tile_blind))
             for e in out.events:
                 self.publish_status(status_level(e), stamp_ns=stamp, mode=out.mode.value, **e)
-            self.next_stamp = stamp + self.dt_ns
-            for buf in (self.ident_ticks, self.plan_ticks, self.poses):
-                buf.prune_before(self.next_stamp)
+            self.joiner.finish(step, [cmd])
 
 
 def main(args=None) -> int:

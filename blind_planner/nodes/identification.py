@@ -15,11 +15,12 @@ from rclpy.node import Node
 from std_msgs.msg import String
 
 from blind_planner.cores.identification import STATUS_EVENTS, IdentificationCore
-from blind_planner.errors import MessageError
+from blind_planner.cores.lockstep import StepJoiner
 from blind_planner.nodes.common import LATCHED_QOS, STEP_QOS, run_node, subscribe_goal
-from blind_planner.nodes.lockstep import StampBuffer, StepNode
+from blind_planner.nodes.lockstep import StepNode
 from blind_planner.topics import ABSTRACTION, CMD_VEL, GATE_TICK, GOAL_POSE, IDENTIFICATION_TICK, POSE
-from msg_adapters import encode_json, pose_to_state, twist_to_input
+from msg_adapters import encode_identification_tick, encode_json, pose_to_state, twist_to_input
+from msg_adapters.errors import MessageError
 
 NODE_NAME = "identification"
 
@@ -32,7 +33,8 @@ class Identification(StepNode, Node):
                                float(self.scenario["sim.real_time_factor"]) == 0.0)
         self.lockstep = bool(self.get_parameter("lockstep").value)
         self.core = IdentificationCore(self.scenario)
-        self.ticks, self.cmds = StampBuffer(), StampBuffer()
+        # step k: gate tick k, pose k if observed, and cmd_vel k-1 (waited for in lockstep only)
+        self.joiner = StepJoiner(self.dt_ns, ("gate",), previous_input=True, wait_for_previous=self.lockstep)
         self.abstraction_pub = self.create_publisher(String, ABSTRACTION, LATCHED_QOS)
         self.tick_pub = self.create_publisher(String, IDENTIFICATION_TICK, STEP_QOS)
         self.create_subscription(String, GATE_TICK, self._on_tick, STEP_QOS)
@@ -44,11 +46,7 @@ class Identification(StepNode, Node):
 
     # -- inputs ---------------------------------------------------------------------------------
     def _on_tick(self, msg: String) -> None:
-        tick = self.decode_tick(msg, GATE_TICK, ("observed",))
-        if tick is None or self.resend(int(tick["stamp_ns"]), self.tick_pub):
-            return
-        self.ticks.put(int(tick["stamp_ns"]), bool(tick["observed"]))
-        self._advance()
+        self.feed_tick("gate", self.decode_tick(msg, GATE_TICK, ("observed",)), self.tick_pub)
 
     def _on_goal(self, msg: PoseStamped) -> None:
         """A goal: refine toward it from the step its stamp names (the planner reports rejections)."""
@@ -60,7 +58,7 @@ class Identification(StepNode, Node):
         reason, scheduled = self.core.request_goal(goal, stamp)
         if reason is not None:
             self.get_logger().info(f"ignored goal {goal.tolist()}: {reason}")
-        else:
+        elif not scheduled.duplicate:
             self.get_logger().info(f"goal {goal.tolist()}: the partition is refined toward it from the first "
                                    f"step with a pose at t >= {scheduled.effective_ns / 1e9:g} s")
 
@@ -70,43 +68,23 @@ class Identification(StepNode, Node):
         except MessageError as exc:
             self.get_logger().error(f"dropped a bad command: {exc}")
             return
-        self.cmds.put(stamp, u)
+        self.joiner.add_input(stamp, u)
         self._advance()
 
     # -- the step -------------------------------------------------------------------------------
     def _advance(self) -> None:
-        while self.next_stamp in self.ticks:
-            stamp = self.next_stamp
-            observed = self.ticks.get(stamp)
-            if observed and stamp not in self.poses:
-                return
-            prev = stamp - self.dt_ns
-            if prev >= 0 and prev not in self.cmds:
-                if self.lockstep:
-                    return
-            u_prev = self.cmds.get(prev) if prev >= 0 else None
-            if u_prev is None and prev >= 0:
-                u_prev = self.cmds.latest_at_or_before(prev)
-            x = self.poses.get(stamp) if observed else None
-            out = self.core.step(stamp, x, u_prev)
-            messages = []
+        for step in self.joiner.ready():
+            stamp, observed = step.stamp, step.observed
+            out = self.core.step(stamp, step.pose, step.previous)
             if out.abstraction is not None:
                 self.abstraction_pub.publish(encode_json("blind_planner/abstraction", out.abstraction.to_dict()))
             version = self.core.abstraction.version if self.core.abstraction is not None else 0
-            tick = encode_json("blind_planner/tick", {
-                "node": NODE_NAME, "stamp_ns": stamp, "observed": bool(observed), "abstraction_version": version,
-                "excitation_u": None if out.excitation_u is None else [float(v) for v in out.excitation_u],
-                "tile": out.tile})
+            tick = encode_identification_tick(NODE_NAME, stamp, observed, version, out.excitation_u, out.tile)
             self.tick_pub.publish(tick)
-            messages.append(tick)
-            self.repeats.put(stamp, messages)
             for e in out.events:
                 if e.get("event") in STATUS_EVENTS:
                     self.publish_status("ok", stamp_ns=stamp, **e)
-            self.next_stamp = stamp + self.dt_ns
-            self.ticks.prune_before(self.next_stamp)
-            self.poses.prune_before(self.next_stamp)
-            self.cmds.prune_before(prev)
+            self.joiner.finish(step, [tick])
 
 
 def main(args=None) -> int:

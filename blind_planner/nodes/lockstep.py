@@ -1,73 +1,25 @@
-"""Per-stamp buffering for the lockstep protocol (see docs/ARCHITECTURE.md, "Time protocol").
+"""The rclpy side of the lockstep step nodes (docs/ARCHITECTURE.md §3 "Time protocol (lockstep)").
 
-Each downstream node processes step k once every input it needs for stamp t_k has arrived, in
-stamp order, whatever order DDS delivered them in. :class:`StampBuffer` keeps one value per stamp
-and forgets stamps older than the last processed one; :class:`RepeatCache` remembers the outputs
-of recent steps so a resent step is answered with exactly the same messages.
+The protocol itself (which inputs make step k ready, pruning, answering repeats) is the ROS-free
+:class:`blind_planner.cores.lockstep.StepJoiner`; :class:`StepNode` only decodes messages, feeds
+the node's joiner and publishes.
 """
 
 from __future__ import annotations
 
-import math
-from collections import OrderedDict
-
-
-class StampBuffer:
-    """Values keyed by integer-nanosecond stamp; the first value for a stamp wins."""
-
-    def __init__(self) -> None:
-        self._data: dict[int, object] = {}
-
-    def put(self, stamp_ns: int, value) -> bool:
-        if stamp_ns in self._data:
-            return False
-        self._data[stamp_ns] = value
-        return True
-
-    def get(self, stamp_ns: int, default=None):
-        return self._data.get(stamp_ns, default)
-
-    def __contains__(self, stamp_ns: int) -> bool:
-        return stamp_ns in self._data
-
-    def latest_at_or_before(self, stamp_ns: int):
-        keys = [k for k in self._data if k <= stamp_ns]
-        return self._data[max(keys)] if keys else None
-
-    def prune_before(self, stamp_ns: int) -> None:
-        for k in [k for k in self._data if k < stamp_ns]:
-            del self._data[k]
-
-    def stamps(self) -> list[int]:
-        return sorted(self._data)
-
-
-class RepeatCache:
-    """The messages published for the last ``size`` steps, to re-send on a repeat."""
-
-    def __init__(self, size: int = 256) -> None:
-        self.size = size
-        self._data: OrderedDict[int, list] = OrderedDict()
-
-    def put(self, stamp_ns: int, messages: list) -> None:
-        self._data[stamp_ns] = messages
-        while len(self._data) > self.size:
-            self._data.popitem(last=False)
-
-    def get(self, stamp_ns: int) -> list | None:
-        return self._data.get(stamp_ns)
+from blind_planner.cores.lockstep import StepJoiner
 
 
 class StepNode:
     """Mixin for the nodes that process lockstep steps in stamp order (identification, planner,
-    controller): scenario, step period, pose and abstraction buffers, and tolerant decoding.
+    controller): scenario, step period, tolerant decoding, status, and feeding ``self.joiner``.
 
     Subclasses (which also derive from ``rclpy.node.Node``) call :meth:`init_step_node` from
-    ``__init__`` and implement ``_advance()``, which processes every step whose inputs are complete.
+    ``__init__``, set ``self.joiner`` (a :class:`~blind_planner.cores.lockstep.StepJoiner`) and
+    implement ``_advance()``, which processes every step ``self.joiner.ready()`` yields.
     """
 
-    #: How many older versions of a latched document are kept (lockstep needs at most one).
-    KEEP_VERSIONS = 2
+    joiner: StepJoiner
 
     def init_step_node(self) -> None:
         from std_msgs.msg import String
@@ -78,16 +30,12 @@ class StepNode:
         self.scenario = load_scenario_parameter(self)
         self.dt_ns = self.scenario.period_ns
         self.n, self.m = self.scenario.n, self.scenario.m
-        self.poses = StampBuffer()
-        self.abstractions: dict = {}
-        self.next_stamp = 0
-        self.repeats = RepeatCache()
         self.status_pub = self.create_publisher(String, STATUS, RECORD_QOS)
 
     def decode(self, msg, schema: str, topic: str) -> dict | None:
         """Decode a JSON document; log and drop it (None) when it is invalid."""
-        from blind_planner.errors import MessageError
         from msg_adapters import decode_json
+        from msg_adapters.errors import MessageError
 
         try:
             return decode_json(msg, schema, topic)
@@ -95,32 +43,17 @@ class StepNode:
             self.get_logger().error(f"dropped a bad message: {exc}")
             return None
 
-    def _tick_field_ok(self, key: str, value) -> bool:
-        def nonneg_int(v):
-            return isinstance(v, int) and not isinstance(v, bool) and v >= 0
-
-        if key == "observed":
-            return isinstance(value, bool)
-        if key.endswith("_version"):
-            return nonneg_int(value)
-        if key == "excitation_u":
-            return value is None or (isinstance(value, list) and len(value) == self.m and all(
-                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value))
-        return True
-
     def decode_tick(self, msg, topic: str, required: tuple = ()) -> dict | None:
-        """Decode a lockstep tick; None (logged) unless ``stamp_ns`` is an integer >= 0 and every
-        ``required`` key is present with the right type (``observed`` a bool, ``*_version`` an
-        integer >= 0, ``excitation_u`` null or m finite numbers)."""
-        d = self.decode(msg, "blind_planner/tick", topic)
-        if d is None:
+        """Decode a lockstep tick with :func:`msg_adapters.ticks.decode_tick` (``required`` keys typed,
+        ``excitation_u`` null or m finite numbers); None (logged) when it is invalid."""
+        from msg_adapters import decode_tick
+        from msg_adapters.errors import MessageError
+
+        try:
+            return decode_tick(msg, topic, required, self.m)
+        except MessageError as exc:
+            self.get_logger().error(f"dropped a bad tick: {exc}")
             return None
-        stamp = d.get("stamp_ns")
-        bad = [k for k in required if k not in d or not self._tick_field_ok(k, d[k])]
-        if not isinstance(stamp, int) or isinstance(stamp, bool) or stamp < 0 or bad:
-            self.get_logger().error(f"[{topic}] dropped a tick with an invalid stamp_ns or fields {bad}: {d!r}")
-            return None
-        return d
 
     def publish_status(self, level: str, **fields) -> None:
         from msg_adapters import encode_json
@@ -128,56 +61,63 @@ class StepNode:
         self.status_pub.publish(encode_json("blind_planner/status", {"node": self.get_name(), "level": level,
                                                                      **fields}))
 
-    def keep_version(self, store: dict, version: int, value) -> None:
-        """Store a versioned document, forgetting versions older than KEEP_VERSIONS behind it."""
-        for v in [v for v in store if v < version - self.KEEP_VERSIONS]:
-            del store[v]
-        store[version] = value
-
     def on_pose(self, msg) -> None:
-        from blind_planner.errors import MessageError
         from blind_planner.topics import POSE
         from msg_adapters import pose_to_state
+        from msg_adapters.errors import MessageError
 
         try:
             x, stamp = pose_to_state(msg, self.n, topic=POSE)
         except MessageError as exc:
             self.get_logger().error(f"dropped a bad pose: {exc}")
             return
-        if stamp >= self.next_stamp:
-            self.poses.put(stamp, x)
+        if self.joiner.add_pose(stamp, x):
             self._advance()
 
-    def decode_versioned(self, msg, schema: str, topic: str, cls, store: dict) -> bool:
-        """Decode a latched, versioned document into ``cls`` and keep it in ``store`` by version.
+    def decode_versioned(self, msg, schema: str, topic: str, cls, kind: str) -> bool:
+        """Decode a latched, versioned document into ``cls`` and give it to the joiner as ``kind``.
 
         False (logged) when it is invalid or malformed.
         """
+        from blind_planner.abstraction.document import decode_document
+        from msg_adapters.errors import MessageError
+
         d = self.decode(msg, schema, topic)
         if d is None:
             return False
         try:
-            doc = cls.from_dict(d)
-        except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
-            self.get_logger().error(f"[{topic}] dropped a malformed {schema}: {exc!r}")
+            doc = decode_document(cls, d, topic)
+        except MessageError as exc:
+            self.get_logger().error(f"dropped a malformed {schema}: {exc}")
             return False
-        self.keep_version(store, doc.version, doc)
+        self.joiner.add_document(kind, doc.version, doc)
         return True
 
     def on_abstraction(self, msg) -> None:
         from blind_planner.abstraction.document import Abstraction
         from blind_planner.topics import ABSTRACTION
 
-        if self.decode_versioned(msg, "blind_planner/abstraction", ABSTRACTION, Abstraction, self.abstractions):
+        if self.decode_versioned(msg, "blind_planner/abstraction", ABSTRACTION, Abstraction, "abstraction"):
             self._advance()
 
-    def resend(self, stamp: int, publisher) -> bool:
-        """Re-send the cached outputs of an already processed step; True if ``stamp`` is old."""
-        if stamp >= self.next_stamp:
-            return False
-        for m in self.repeats.get(stamp) or []:
+    def feed_tick(self, stream: str, tick: dict | None, repeat_publisher=None) -> None:
+        """Give a decoded tick (None: dropped) to the joiner and process what became ready.
+
+        A tick of an already processed step is a resend: answered from the cache on
+        ``repeat_publisher``, or ignored when that is None.
+        """
+        if tick is None:
+            return
+        stamp = int(tick["stamp_ns"])
+        if self.joiner.add_tick(stream, stamp, tick):
+            self._advance()
+        elif repeat_publisher is not None:
+            self.republish(stamp, repeat_publisher)
+
+    def republish(self, stamp: int, publisher) -> None:
+        """Answer a repeated (already processed) stamp: re-send its cached outputs (§3 "Resend")."""
+        for m in self.joiner.repeated(stamp):
             publisher.publish(m)
-        return True
 
     def _advance(self) -> None:  # pragma: no cover - abstract
         raise NotImplementedError

@@ -16,7 +16,6 @@ ground-truth stamp (the simulator's resend) re-sends the same outputs without dr
 
 from __future__ import annotations
 
-import copy
 import math
 import time
 from collections import OrderedDict
@@ -27,13 +26,13 @@ from rclpy.node import Node
 from std_msgs.msg import String
 
 from blind_planner.cores.gate import GateCore
-from blind_planner.errors import ConfigError, MessageError
+from blind_planner.errors import ConfigError
 from blind_planner.nodes.common import RECORD_QOS, STEP_QOS, load_scenario_parameter, run_node
 from blind_planner.topics import GATE_TICK, GROUND_TRUTH_POSE, POSE, STATUS
-from msg_adapters import encode_json, pose_to_state
+from msg_adapters import encode_gate_tick, encode_json, pose_to_state, with_position
+from msg_adapters.errors import MessageError
 
 NODE_NAME = "observation_gate"
-TICK_SCHEMA = "blind_planner/tick"
 #: How many recent steps' outputs are kept to answer repeats.
 REPEAT_CACHE = 256
 STATUS_PERIOD_S = 1.0
@@ -94,12 +93,8 @@ class ObservationGate(Node):
             if decision.observed:
                 out = msg
                 if self.core.noise_std > 0:
-                    out = copy.deepcopy(msg)
-                    coords = ("x", "y", "z")[: self.n]
-                    for axis, value in zip(coords, decision.x_out):
-                        setattr(out.pose.position, axis, float(value))
-            tick = encode_json(TICK_SCHEMA, {"node": NODE_NAME, "stamp_ns": int(stamp),
-                                             "observed": bool(decision.observed), "dropped": bool(decision.dropped)})
+                    out = with_position(msg, decision.x_out[: self.n])
+            tick = encode_gate_tick(NODE_NAME, stamp, decision.observed, decision.dropped)
             cached = (out, tick)
             self._cache[stamp] = cached
             while len(self._cache) > REPEAT_CACHE:

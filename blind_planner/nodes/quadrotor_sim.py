@@ -1,6 +1,10 @@
 """`quadrotor_sim` node: owns sim time, integrates the true dynamics from ``cmd_vel``, publishes the truth.
 
-Lockstep protocol, sim side (docs/ARCHITECTURE.md "Lockstep time protocol"): for step k (sim time
+The stepping rules (start-up, lockstep, resend, real time, finishing) are the ROS-free
+:class:`blind_planner.cores.sim_stepper.SimStepper`, which the in-process loop drives too; this node
+feeds it peer counts, commands and wall-clock ticks and performs the actions it returns.
+
+Lockstep protocol, sim side (docs/ARCHITECTURE.md §3 "Time protocol (lockstep)"): for step k (sim time
 ``t_k = k * period_ns``) publish ``/clock`` = t_k, ``ground_truth/pose`` and ``ground_truth/odom``
 stamped t_k, then wait for ``cmd_vel`` stamped exactly t_k; older stamps are dropped (debug log), newer
 ones are errors (logged, ignored). The command is clipped to the input box (counted, throttled
@@ -37,18 +41,37 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from std_msgs.msg import String
 
 from blind_planner.cores.sim import TRACKING_MODES, CommandFilter, SimCore, WorkspaceMonitor
-from blind_planner.errors import ConfigError, MessageError
+from blind_planner.cores.sim_stepper import (
+    IGNORED_NEWER,
+    IGNORED_OLDER,
+    ApplyCommand,
+    Finish,
+    IgnoreCommand,
+    PublishStep,
+    SimAction,
+    SimStepper,
+    Started,
+    Waiting,
+)
+from blind_planner.errors import ConfigError
 from blind_planner.nodes.common import RECORD_QOS, STEP_QOS, load_scenario_parameter, run_node
 from blind_planner.topics import APPLIED_CMD, CLOCK, CMD_VEL, GROUND_TRUTH_ODOM, GROUND_TRUTH_POSE, STATUS
-from msg_adapters import encode_json, input_to_twist, ns_to_stamp, stamp_to_ns, state_to_pose, twist_to_input
+from msg_adapters import (
+    encode_json,
+    input_to_twist,
+    ns_to_clock,
+    stamp_to_ns,
+    state_to_odometry,
+    state_to_pose,
+    twist_to_input,
+)
+from msg_adapters.errors import MessageError
 
 NODE_NAME = "quadrotor_sim"
 #: Minimum wall seconds between two throttled warnings of the same kind.
 WARN_THROTTLE_S = 5.0
 #: Minimum wall seconds between two routine status messages (events are sent at once).
 STATUS_PERIOD_S = 1.0
-#: Wall seconds between start-up log lines while waiting for peers.
-STARTUP_LOG_PERIOD_S = 3.0
 
 
 class QuadrotorSim(Node):
@@ -69,8 +92,7 @@ class QuadrotorSim(Node):
         self.params = p
         self.period_ns = int(round(1e9 / p["rate_hz"]))
         self.dt = self.period_ns * 1e-9
-        self.final_step = -(-s.max_sim_time_ns // self.period_ns)
-        self.timeout_ns = int(round(p["command_timeout_s"] * 1e9))
+        self.final_step = s.max_steps   # the time limit's one rule (Scenario.max_steps)
         self.core = SimCore(s.dynamics(), s.start, self.dt, altitude=float(s["sim.altitude"]),
                             tracking=p["tracking"], gui=p["gui"])
         self.rng = np.random.default_rng(p["seed"])  # reserved: the simulator has no random element yet
@@ -78,21 +100,13 @@ class QuadrotorSim(Node):
         self.workspace = WorkspaceMonitor(s.workspace)
         self.m = s.m
 
-        self.k = 0
-        self.started = False
-        self.finished = False
-        self.stale_count = 0
-        self.resend_count = 0
-        self.older_count = 0
-        self.newer_count = 0
-        self.latest_cmd: tuple[int, np.ndarray] | None = None  # real-time mode: (stamp_ns, checked command)
-        self._last_publish_wall = 0.0
+        self.stepper = SimStepper(self.period_ns, self.final_step, self.m, lockstep=self.lockstep_mode,
+                                  real_time_factor=p["real_time_factor"], command_timeout_s=p["command_timeout_s"],
+                                  resend_period_s=p["resend_period_s"], startup_settle_s=p["startup_settle_s"],
+                                  min_pose_subscribers=int(p["min_pose_subscribers"]), clock=time.monotonic)
         self._last_warn: dict[str, float] = {}
         self._status_dirty = True
         self._last_status_wall = -math.inf
-        self._startup_t0 = time.monotonic()
-        self._startup_logged = -math.inf
-        self._ready_since: float | None = None
 
         self.clock_pub = self.create_publisher(ClockMsg, CLOCK, STEP_QOS)
         self.pose_pub = self.create_publisher(PoseStamped, GROUND_TRUTH_POSE, STEP_QOS)
@@ -106,7 +120,7 @@ class QuadrotorSim(Node):
         self.startup_timer = self.create_timer(0.05, self._startup_check, clock=steady)
         self.resend_timer = None
         if self.lockstep_mode:
-            self.resend_timer = self.create_timer(min(0.1, p["resend_period_s"] / 4.0), self._resend_check,
+            self.resend_timer = self.create_timer(min(0.1, p["resend_period_s"] / 4.0), self._wall_tick,
                                                   clock=steady, autostart=False)
         self.step_timer = None
         self.status_timer = self.create_timer(STATUS_PERIOD_S / 2.0, self._status_tick, clock=steady)
@@ -144,7 +158,7 @@ class QuadrotorSim(Node):
 
     # -- helpers -------------------------------------------------------------------------------
     def t_ns(self, k: int | None = None) -> int:
-        return (self.k if k is None else k) * self.period_ns
+        return (self.stepper.k if k is None else k) * self.period_ns
 
     def _warn_throttled(self, kind: str, text: str) -> None:
         now = time.monotonic()
@@ -155,23 +169,12 @@ class QuadrotorSim(Node):
     def _publish_step(self) -> None:
         """Publish /clock, ground_truth/pose and ground_truth/odom for the current step."""
         t = self.t_ns()
-        self.clock_pub.publish(ClockMsg(clock=ns_to_stamp(t)))
+        self.clock_pub.publish(ns_to_clock(t))
         x = self.core.x
         z = self.core.altitude_now()
         pose = state_to_pose(x, t, "map", z)
         self.pose_pub.publish(pose)
-        odom = Odometry()
-        odom.header = pose.header
-        odom.child_frame_id = "base_link"
-        odom.pose.pose = pose.pose
-        v = self.core.velocity
-        odom.twist.twist.linear.x = float(v[0])
-        if v.shape[0] > 1:
-            odom.twist.twist.linear.y = float(v[1])
-        if v.shape[0] > 2:
-            odom.twist.twist.linear.z = float(v[2])
-        self.odom_pub.publish(odom)
-        self._last_publish_wall = time.monotonic()
+        self.odom_pub.publish(state_to_odometry(x, self.core.velocity, t, "map", z))
 
     def _check_command(self, msg: TwistStamped) -> np.ndarray:
         """Decode, validate and clip one command; returns the command to apply (m,)."""
@@ -190,142 +193,115 @@ class QuadrotorSim(Node):
         self._status_dirty = True
         return decision.u
 
-    def _advance(self, u: np.ndarray) -> None:
-        """Echo the applied command for step k, integrate [t_k, t_{k+1}) and publish step k+1."""
-        self.applied_pub.publish(input_to_twist(u, self.t_ns()))
-        if self.k >= self.final_step:
-            self._finish()
+    # -- the stepper's actions --------------------------------------------------------------------
+    def _perform(self, actions: list[SimAction]) -> None:
+        """Carry out the stepper's actions, in order (StoreCommand needs nothing)."""
+        for a in actions:
+            if isinstance(a, PublishStep):
+                if a.resend:
+                    self.get_logger().info(f"no command for step {a.k} (t = {a.stamp_ns} ns) after "
+                                           f"{self.params['resend_period_s']:g} s: republishing it "
+                                           f"({self.stepper.resend_count} resend(s) so far)")
+                self._publish_step()
+                self._status_dirty = True
+            elif isinstance(a, ApplyCommand):
+                self._apply(a)
+            elif isinstance(a, Finish):
+                self._finish(a)
+            elif isinstance(a, IgnoreCommand):
+                self._log_ignored(a)
+            elif isinstance(a, Started):
+                self.startup_timer.cancel()
+                self.get_logger().info(f"peers present ({a.pose_subscribers} pose subscriber(s), "
+                                       f"{a.cmd_publishers} command publisher(s)); publishing step 0")
+            elif isinstance(a, Waiting):
+                need = f"a {GROUND_TRUTH_POSE} subscriber (have {a.pose_subscribers})"
+                if self.lockstep_mode:
+                    need += f" and a {CMD_VEL} publisher (have {a.cmd_publishers})"
+                self.get_logger().info(f"waiting for {need}; {a.waited_s:.0f} s so far")
+
+    def _apply(self, a: ApplyCommand) -> None:
+        """Echo the applied command for step k and, unless it is the last step, integrate [t_k, t_{k+1})."""
+        if a.stale:
+            latest = self.stepper.latest_cmd
+            age = "none received" if latest is None else f"newest is {(a.stamp_ns - latest[0]) * 1e-9:.3f} s old"
+            self._warn_throttled("stale", f"no command within command_timeout_s = "
+                                          f"{self.params['command_timeout_s']:g} s ({age}): applying the zero "
+                                          f"command; {self.stepper.stale_count} stale step(s)")
+        self.applied_pub.publish(input_to_twist(a.u, a.stamp_ns))
+        if not a.integrate:
             return
-        x = self.core.step(u)
-        self.k += 1
+        x = self.core.step(a.u)
+        t = (a.k + 1) * self.dt
         event = self.workspace.update(x)
         if event == "left":
-            self.get_logger().error(f"left the workspace at t = {self.k * self.dt:.3f} s, x = {x.tolist()}")
+            self.get_logger().error(f"left the workspace at t = {t:.3f} s, x = {x.tolist()}")
             self._publish_status(event="left_workspace")
         elif event == "reentered":
-            self.get_logger().info(f"re-entered the workspace at t = {self.k * self.dt:.3f} s, x = {x.tolist()}")
+            self.get_logger().info(f"re-entered the workspace at t = {t:.3f} s, x = {x.tolist()}")
             self._publish_status(event="reentered_workspace")
-        self._publish_step()
-        self._status_dirty = True
-        if self.k >= self.final_step and not self.lockstep_mode:
-            self._finish()
 
-    def _finish(self) -> None:
-        if self.finished:
-            return
-        self.finished = True
+    def _finish(self, a: Finish) -> None:
         for timer in (self.resend_timer, self.step_timer):
             if timer is not None:
                 timer.cancel()
-        self.get_logger().info(f"sim.max_sim_time reached at step {self.k} (t = {self.k * self.dt:g} s); "
+        self.get_logger().info(f"sim.max_sim_time reached at step {a.k} (t = {a.k * self.dt:g} s); "
                                "stopped stepping")
         self._publish_status(event="max_sim_time")
 
-    # -- start-up ------------------------------------------------------------------------------
+    def _log_ignored(self, a: IgnoreCommand) -> None:
+        if a.reason == IGNORED_NEWER:
+            self._status_dirty = True
+            self.get_logger().error(f"command stamped {a.stamp_ns} ns is newer than the current step t_k = "
+                                    f"{a.current_ns} ns: ignored (a controller must answer the step it was given)")
+        elif a.reason == IGNORED_OLDER and self.lockstep_mode:
+            self.get_logger().debug(f"command stamped {a.stamp_ns} ns is for an earlier step "
+                                    f"(t_k = {a.current_ns} ns): dropped")
+        elif a.reason == IGNORED_OLDER:
+            self.get_logger().debug(f"command stamped {a.stamp_ns} ns is not newer than the latest one: dropped")
+        else:
+            self.get_logger().debug(f"command stamped {a.stamp_ns} ns before step 0 was published: ignored")
+
+    # -- events ----------------------------------------------------------------------------------
     def _startup_check(self) -> None:
-        subs = self.pose_pub.get_subscription_count()
-        pubs = self.cmd_sub.get_publisher_count()
-        ready = subs >= max(1, int(self.params["min_pose_subscribers"])) and (pubs >= 1 or not self.lockstep_mode)
-        now = time.monotonic()
-        if ready and self._ready_since is None:
-            self._ready_since = now
-        elif not ready:
-            self._ready_since = None
-        if ready and now - self._ready_since < self.params["startup_settle_s"]:
-            return  # peers just appeared: let discovery of their other endpoints finish
-        if not ready:
-            if now - self._startup_logged >= STARTUP_LOG_PERIOD_S:
-                self._startup_logged = now
-                need = f"a {GROUND_TRUTH_POSE} subscriber (have {subs})"
-                if self.lockstep_mode:
-                    need += f" and a {CMD_VEL} publisher (have {pubs})"
-                self.get_logger().info(f"waiting for {need}; {now - self._startup_t0:.0f} s so far")
+        actions = self.stepper.check_startup(self.pose_pub.get_subscription_count(),
+                                             self.cmd_sub.get_publisher_count())
+        self._perform(actions)
+        if not any(isinstance(a, Started) for a in actions):
             return
-        self.startup_timer.cancel()
-        self.started = True
-        self.get_logger().info(f"peers present ({subs} pose subscriber(s), {pubs} command publisher(s)); "
-                               "publishing step 0")
-        self._publish_step()
         self._publish_status()
         if self.lockstep_mode:
             self.resend_timer.reset()
         else:
-            period = self.dt / self.params["real_time_factor"]
-            self.step_timer = self.create_timer(period, self._realtime_tick, clock=self._steady)
+            self.step_timer = self.create_timer(self.stepper.wall_period_s, self._wall_tick, clock=self._steady)
 
-    # -- lockstep --------------------------------------------------------------------------------
     def _on_cmd(self, msg: TwistStamped) -> None:
-        stamp = stamp_to_ns(msg.header.stamp)
-        if not self.started:
-            self.get_logger().debug(f"command stamped {stamp} ns before step 0 was published: ignored")
-            return
-        t = self.t_ns()
-        if stamp > t:
-            self.newer_count += 1
-            self._status_dirty = True
-            self.get_logger().error(f"command stamped {stamp} ns is newer than the current step t_k = {t} ns: "
-                                    "ignored (a controller must answer the step it was given)")
-            return
-        if self.lockstep_mode:
-            if stamp < t or self.finished:
-                self.older_count += 1
-                self.get_logger().debug(f"command stamped {stamp} ns is for an earlier step (t_k = {t} ns): dropped")
-                return
-            self._advance(self._check_command(msg))
-        else:
-            if self.latest_cmd is not None and stamp <= self.latest_cmd[0]:
-                self.older_count += 1
-                self.get_logger().debug(f"command stamped {stamp} ns is not newer than the latest one: dropped")
-                return
-            self.latest_cmd = (stamp, self._check_command(msg))
+        self._perform(self.stepper.on_command(stamp_to_ns(msg.header.stamp), lambda: self._check_command(msg)))
 
-    def _resend_check(self) -> None:
-        if self.finished or not self.started:
-            return
-        if time.monotonic() - self._last_publish_wall >= self.params["resend_period_s"]:
-            self.resend_count += 1
-            self._status_dirty = True
-            self.get_logger().info(f"no command for step {self.k} (t = {self.t_ns()} ns) after "
-                                   f"{self.params['resend_period_s']:g} s: republishing it "
-                                   f"({self.resend_count} resend(s) so far)")
-            self._publish_step()
-
-    # -- real time -------------------------------------------------------------------------------
-    def _realtime_tick(self) -> None:
-        if self.finished:
-            return
-        t = self.t_ns()
-        if self.latest_cmd is not None and t - self.latest_cmd[0] <= self.timeout_ns:
-            u = self.latest_cmd[1]
-        else:
-            u = np.zeros(self.m)
-            self.stale_count += 1
-            age = ("none received" if self.latest_cmd is None
-                   else f"newest is {(t - self.latest_cmd[0]) * 1e-9:.3f} s old")
-            self._warn_throttled("stale", f"no command within command_timeout_s = "
-                                          f"{self.params['command_timeout_s']:g} s ({age}): applying the zero "
-                                          f"command; {self.stale_count} stale step(s)")
-        self._advance(u)
+    def _wall_tick(self) -> None:
+        """Lockstep: the resend check; real time: the step timer."""
+        self._perform(self.stepper.on_wall_time())
 
     # -- status ----------------------------------------------------------------------------------
     def status_payload(self) -> dict:
+        st = self.stepper
         if not self.workspace.inside:
             level, message = "error", "outside the workspace"
-        elif self.commands.rejected_count or self.newer_count or self.stale_count or self.commands.clipped_count:
+        elif self.commands.rejected_count or st.newer_count or st.stale_count or self.commands.clipped_count:
             level, message = "warn", "running; some commands were clipped, rejected, stale or out of step"
         else:
             level, message = "ok", "running"
-        if not self.started:
+        if not st.started:
             message = "waiting for peers"
-        elif self.finished:
+        elif st.finished:
             message = "max_sim_time reached; stopped stepping"
         return {"node": NODE_NAME, "level": level, "message": message,
-                "mode": "lockstep" if self.lockstep_mode else "real_time", "step": self.k,
-                "stamp_ns": self.t_ns(), "sim_time_s": self.k * self.dt, "x": self.core.x.tolist(),
+                "mode": "lockstep" if self.lockstep_mode else "real_time", "step": st.k,
+                "stamp_ns": st.t_ns, "sim_time_s": st.k * self.dt, "x": self.core.x.tolist(),
                 "clipped": self.commands.clipped_count, "rejected": self.commands.rejected_count,
-                "stale": self.stale_count, "resends": self.resend_count, "ignored_older": self.older_count,
-                "ignored_newer": self.newer_count, "inside_workspace": self.workspace.inside,
-                "workspace_exits": self.workspace.exits, "finished": self.finished}
+                "stale": st.stale_count, "resends": st.resend_count, "ignored_older": st.older_count,
+                "ignored_newer": st.newer_count, "inside_workspace": self.workspace.inside,
+                "workspace_exits": self.workspace.exits, "finished": st.finished}
 
     def _publish_status(self, event: str | None = None) -> None:
         data = self.status_payload()

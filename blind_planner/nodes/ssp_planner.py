@@ -22,12 +22,13 @@ from rclpy.node import Node
 from std_msgs.msg import String
 from visualization_msgs.msg import MarkerArray
 
+from blind_planner.cores.lockstep import StepJoiner
 from blind_planner.cores.planner import PlannerCore, status_level
-from blind_planner.errors import MessageError
 from blind_planner.nodes.common import LATCHED_QOS, STEP_QOS, run_node, subscribe_goal
-from blind_planner.nodes.lockstep import StampBuffer, StepNode
+from blind_planner.nodes.lockstep import StepNode
 from blind_planner.topics import ABSTRACTION, GOAL_POSE, IDENTIFICATION_TICK, MARKERS, PLAN, PLANNER_TICK, POLICY, POSE
-from msg_adapters import encode_json, pose_to_state, route_to_path
+from msg_adapters import encode_json, encode_planner_tick, pose_to_state, route_to_path
+from msg_adapters.errors import MessageError
 from msg_adapters.markers import abstraction_markers
 
 NODE_NAME = "ssp_planner"
@@ -40,7 +41,9 @@ class SspPlanner(StepNode, Node):
         self.declare_parameter("lambda", float(self.scenario["risk.lambda"]))
         lam = float(self.get_parameter("lambda").value)
         self.core = PlannerCore(self.scenario, lam=lam)
-        self.ticks = StampBuffer()
+        # step k: identification tick k, pose k if observed, and the abstraction version it names
+        self.joiner = StepJoiner(self.dt_ns, ("identification",),
+                                 documents={"abstraction": ("identification", "abstraction_version")})
         self.last_used_abstraction = 0
         self.policy_pub = self.create_publisher(String, POLICY, LATCHED_QOS)
         self.plan_pub = self.create_publisher(Path, PLAN, LATCHED_QOS)
@@ -50,6 +53,8 @@ class SspPlanner(StepNode, Node):
         self.create_subscription(PoseStamped, POSE, self.on_pose, STEP_QOS)
         self.create_subscription(String, ABSTRACTION, self.on_abstraction, LATCHED_QOS)
         subscribe_goal(self, self._on_goal)
+        for scheduled in self.core.goals.scheduled:   # the scenario's goal changes (scenario.goals)
+            self._report_accepted(scheduled)
         self.get_logger().info(f"lambda = {lam:g}, cost model {self.scenario['risk.cost_model']}, "
                                f"estimator {self.scenario['risk.estimator']}")
 
@@ -65,7 +70,14 @@ class SspPlanner(StepNode, Node):
             self.get_logger().error(f"rejected goal {goal.tolist()}: {reason}")
             self.publish_status("warn", event="goal_rejected", reason=reason, goal=goal.tolist())
             return
-        at = scheduled.effective_ns / 1e9
+        if scheduled.duplicate:
+            self.get_logger().debug(f"goal {goal.tolist()}: already scheduled by the scenario")
+            return
+        self._report_accepted(scheduled)
+
+    def _report_accepted(self, scheduled) -> None:
+        """Log and publish ``goal_accepted`` for a goal queued in the core's schedule."""
+        goal, at = scheduled.goal, scheduled.effective_ns / 1e9
         if scheduled.late:
             self.get_logger().warning(f"goal {goal.tolist()} stamped t = {scheduled.requested_ns / 1e9:g} s arrived "
                                       f"late; it holds from step t = {at:g} s")
@@ -81,26 +93,16 @@ class SspPlanner(StepNode, Node):
                             wall_clock=scheduled.wall_clock)
 
     def _on_tick(self, msg: String) -> None:
-        d = self.decode_tick(msg, IDENTIFICATION_TICK, ("observed", "abstraction_version"))
-        if d is None or self.resend(int(d["stamp_ns"]), self.tick_pub):
-            return
-        self.ticks.put(int(d["stamp_ns"]), d)
-        self._advance()
+        self.feed_tick("identification", self.decode_tick(msg, IDENTIFICATION_TICK,
+                                                          ("observed", "abstraction_version")), self.tick_pub)
 
     def _advance(self) -> None:
-        while self.next_stamp in self.ticks:
-            stamp = self.next_stamp
-            tick = self.ticks.get(stamp)
-            observed = bool(tick["observed"])
-            if observed and stamp not in self.poses:
-                return
-            av = int(tick["abstraction_version"])
-            if av and av not in self.abstractions:
-                return
-            abstraction = self.abstractions.get(av)
+        for step in self.joiner.ready():
+            stamp = step.stamp
+            av, abstraction = step.versions["abstraction"], step.documents["abstraction"]
             new_abstraction = av != self.last_used_abstraction
             self.last_used_abstraction = av
-            out = self.core.step(stamp, self.poses.get(stamp) if observed else None, abstraction, new_abstraction)
+            out = self.core.step(stamp, step.pose, abstraction, new_abstraction)
             if out.policy is not None:
                 self.policy_pub.publish(encode_json("blind_planner/policy", out.policy.to_dict()))
                 self.plan_pub.publish(route_to_path(self.core.route_points(abstraction, out.policy), stamp))
@@ -108,13 +110,9 @@ class SspPlanner(StepNode, Node):
             for e in out.events:
                 self.publish_status(status_level(e), stamp_ns=stamp, **e)
             version = self.core.policy.version if self.core.policy is not None else 0
-            ptick = encode_json("blind_planner/tick", {"node": NODE_NAME, "stamp_ns": stamp,
-                                                       "policy_version": version})
+            ptick = encode_planner_tick(NODE_NAME, stamp, version)
             self.tick_pub.publish(ptick)
-            self.repeats.put(stamp, [ptick])
-            self.next_stamp = stamp + self.dt_ns
-            self.ticks.prune_before(self.next_stamp)
-            self.poses.prune_before(self.next_stamp)
+            self.joiner.finish(step, [ptick])
 
 
 def main(args=None) -> int:

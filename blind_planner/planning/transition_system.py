@@ -10,7 +10,7 @@ stochastic actions of blind tiles); no ROS, no JSON.
   a distribution over successors (neighbour tiles or :data:`FAILURE`, an exit through the
   workspace boundary).
 
-Costs of a blind action (paper eq. costUnobserved and DESIGN §7.7):
+Costs of a blind action (paper eq. costUnobserved and docs/ARCHITECTURE.md §9.7):
 
 * ``cost_model="paper"``: intended successor ``T``; unintended ``v_j``: ``lambda * d_obs(v_j)``,
   with ``d_obs`` the Euclidean distance between tile centres to the nearest observed tile (0 for

@@ -2,14 +2,14 @@
 
 * Certified edges: the exit-time bound ``T <= (beta - alpha) / c_1`` with
   ``alpha = min_j n_e^T v_j``, ``beta = max_j n_e^T v_j`` and
-  ``c_1 = min_j n_e^T (A v_j + B u_j + c)`` (the paper's formula lacks the parentheses, DESIGN
-  §7.1). For predicted tiles ``c_1`` is the worst case over Theta
+  ``c_1 = min_j n_e^T (A v_j + B u_j + c)`` (the paper's formula lacks the parentheses, docs/ARCHITECTURE.md
+  §9.1). For predicted tiles ``c_1`` is the worst case over Theta
   (:attr:`PredictedReachability.exit_speed_worst`); for a guarantee on the true dynamics subtract
   the within-tile remainder (:attr:`FacetReachability.exit_speed_guaranteed`). Seconds.
 * Uncertain edges: ``w = C_u l_u / (1 + beta_u E[IG_e])`` with
   ``E[IG_e] = p_e sum_{e' in E(l')} H(e')``, ``E(l')`` the uncertain out-edges of the tile the edge
   reaches (all of them, the one leading back included), ``H`` the binary entropy in nats and
-  ``p_e = 0.5`` without a prior (DESIGN §4).
+  ``p_e = 0.5`` without a prior (docs/ARCHITECTURE.md §4.6).
 
 Edges are given as arrays ``edge_from``/``edge_to`` (E,) of tile indices so that non-uniform
 partitions (one facet, several neighbours) are handled the same way.
@@ -22,7 +22,7 @@ import numpy as np
 from blind_planner.errors import ShapeError
 from blind_planner.geometry.boxes import unit_normals, vertex_bits
 
-#: Prior probability that an uncertain edge exists when nothing else is known (DESIGN §4).
+#: Prior probability that an uncertain edge exists when nothing else is known (docs/ARCHITECTURE.md §4.6).
 P_PRIOR = 0.5
 
 

@@ -12,7 +12,7 @@ For a box, ``W_j`` holds one facet per axis. On the exit axis that facet is ``e`
 condition; so each vertex has exactly ``n - 1`` *side* constraints, one per other axis, and the
 conditions decouple per vertex into tiny LPs in ``u_j`` (m variables).
 
-Margins (DESIGN §4, §7.3, §7.5): the strict ``>`` is enforced as ``exit >= exit_margin`` and the
+Margins (docs/ARCHITECTURE.md §4.4, §9.3, §9.5): the strict ``>`` is enforced as ``exit >= exit_margin`` and the
 sides as ``side <= -side_margin``; a ``remainder`` (e.g. from :func:`tile_remainder`, the
 nonlinear error inside the tile) is added to both so a certificate also covers the true dynamics.
 
@@ -51,12 +51,27 @@ import numpy as np
 
 from blind_planner.errors import ShapeError
 from blind_planner.geometry.boxes import Box, kuhn_permutations, kuhn_simplex_vertices, vertex_bits
-from blind_planner.models.affine import AffineModel, ModelSet, within_tile_remainder
+from blind_planner.models.affine import AFFINE_FIELDS, AffineModel, ModelSet, affine_arrays, within_tile_remainder
 
 #: Absolute tolerance (m/s) on LP constraints and on the ``t* >= 0`` feasibility test.
 TOL = 1e-9
 
 RULES = ("balanced", "max_exit")
+#: Defaults of the vertex-control rule (module docstring) shared by every entry point:
+#: ``balanced`` with side slack weighted like exit slack (``gamma`` 1) and half the max-min
+#: robustness kept (``robust_fraction`` 0.5; docs/ARCHITECTURE.md §4.4: 98.4 % of certified facets
+#: survive the true closed loop, against 50 % for ``max_exit``).
+DEFAULT_RULE = "balanced"
+DEFAULT_GAMMA = 1.0
+DEFAULT_ROBUST_FRACTION = 0.5
+#: Grid cells per input axis for the ``||u||_2`` bound (docs/ARCHITECTURE.md §9.4): 2 puts the origin of a symmetric
+#: input box on a grid point, where the bound is exact.
+DEFAULT_CELLS_PER_AXIS = 2
+#: Seed and range of the random values that reveal structurally singular row subsets
+#: (:func:`_structural_combos`), and the |det| below which such a subset counts as singular.
+_PATTERN_SEED, _PATTERN_RANGE, _PATTERN_DET_TOL = 12345, (1.0, 2.0), 1e-9
+#: Relative |det| (against Hadamard's bound) below which a k x k system counts as singular.
+_SINGULAR_RTOL = 1e-12
 
 
 # --------------------------------------------------------------------------------------------
@@ -74,20 +89,8 @@ class ModelBatch:
     x_ref: np.ndarray
 
     def __post_init__(self) -> None:
-        A = np.asarray(self.A, dtype=float)
-        B = np.asarray(self.B, dtype=float)
-        c = np.asarray(self.c, dtype=float)
-        x_ref = np.asarray(self.x_ref, dtype=float)
-        if c.ndim != 2:
-            raise ShapeError(f"ModelBatch.c: expected (T, n), got {c.shape}")
-        T, n = c.shape
-        if A.shape != (T, n, n):
-            raise ShapeError(f"ModelBatch.A: expected ({T}, {n}, {n}), got {A.shape}")
-        if B.ndim != 3 or B.shape[:2] != (T, n):
-            raise ShapeError(f"ModelBatch.B: expected ({T}, {n}, m), got {B.shape}")
-        if x_ref.shape != (T, n):
-            raise ShapeError(f"ModelBatch.x_ref: expected ({T}, {n}), got {x_ref.shape}")
-        for name, value in (("A", A), ("B", B), ("c", c), ("x_ref", x_ref)):
+        arrays = affine_arrays("ModelBatch", self.A, self.B, self.c, self.x_ref, batched=True)
+        for name, value in zip(AFFINE_FIELDS, arrays):
             object.__setattr__(self, name, value)
 
     @classmethod
@@ -169,9 +172,9 @@ def _structural_combos(G: np.ndarray, k: int) -> np.ndarray:
     M = G.shape[1]
     combos = _combos(M, k)
     pattern = np.any(G != 0, axis=0)  # (M, k)
-    R = pattern * np.random.default_rng(12345).uniform(1.0, 2.0, size=pattern.shape)
+    R = pattern * np.random.default_rng(_PATTERN_SEED).uniform(*_PATTERN_RANGE, size=pattern.shape)
     det = np.abs(np.linalg.det(R[combos]))
-    return combos[det > 1e-9]
+    return combos[det > _PATTERN_DET_TOL]
 
 
 def batched_lp_max(obj: np.ndarray, G: np.ndarray, h: np.ndarray, tol: float = TOL,
@@ -211,7 +214,7 @@ def batched_lp_max(obj: np.ndarray, G: np.ndarray, h: np.ndarray, tol: float = T
         except np.linalg.LinAlgError:  # some system exactly singular: mask those and retry
             det = np.linalg.det(Gs)
             scale = np.prod(np.linalg.norm(Gs, axis=-1), axis=-1)  # Hadamard bound on |det|
-            ok = np.abs(det) > 1e-12 * scale
+            ok = np.abs(det) > _SINGULAR_RTOL * scale
             Gs = np.where(ok[..., None, None], Gs, eye)
             hs = np.where(ok[..., None], hs, 0.0)
             z = np.linalg.solve(Gs, hs[..., None])[..., 0]
@@ -259,11 +262,11 @@ def _box_rows(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return H, np.concatenate([hi, -lo])
 
 
-def input_cells(input_box: Box, bound: str = "l2", cells_per_axis: int = 2) -> InputCells:
+def input_cells(input_box: Box, bound: str = "l2", cells_per_axis: int = DEFAULT_CELLS_PER_AXIS) -> InputCells:
     """Cover the input box with cells carrying a sound affine upper bound of the input norm.
 
     * ``bound="none"``: one cell, the box itself, ``ell = 0`` (known model, no ``eps_B`` term).
-    * ``bound="l2"`` (DESIGN §7.4): grid the box into ``cells_per_axis^m`` boxes, split each into
+    * ``bound="l2"`` (docs/ARCHITECTURE.md §9.4): grid the box into ``cells_per_axis^m`` boxes, split each into
       its m! Kuhn simplices, and on each simplex take the affine interpolant of ``||u||_2`` at its
       vertices: a convex function lies below its interpolant on a simplex, so ``ell >= ||u||_2``
       (exact at the grid points; with an even grid on a symmetric box the origin is a grid point).
@@ -328,7 +331,7 @@ def input_norm_max(input_box: Box) -> float:
 
 
 def tile_remainder(tiles_lo, tiles_hi, x_ref, input_box: Box, L_df: float, L_g: float) -> np.ndarray:
-    """(T,) bound on ``|true xdot - affine model|`` in each tile (DESIGN §7.3), m/s.
+    """(T,) bound on ``|true xdot - affine model|`` in each tile (docs/ARCHITECTURE.md §9.3), m/s.
 
     :func:`models.within_tile_remainder` with the radius ``max_j ||v_j - x_ref||`` (the tile's
     half-diagonal when ``x_ref`` is its centre) and the input box's largest norm. Valid when the
@@ -392,9 +395,11 @@ def _per_tile(value, T: int, name: str) -> np.ndarray:
 
 
 def robust_facet_reachability(tiles_lo, tiles_hi, centers: ModelBatch, eps, input_box: Box, *,
-                              sense: str = "certify", bound: str = "l2", cells_per_axis: int = 2,
+                              sense: str = "certify", bound: str = "l2",
+                              cells_per_axis: int = DEFAULT_CELLS_PER_AXIS,
                               exit_margin=0.05, side_margin=0.05, remainder=0.0,
-                              rule: str = "balanced", gamma: float = 1.0, robust_fraction: float = 0.5,
+                              rule: str = DEFAULT_RULE, gamma: float = DEFAULT_GAMMA,
+                              robust_fraction: float = DEFAULT_ROBUST_FRACTION,
                               controls: bool = True, eps_origin=None, facet_mask=None) -> FacetReachability:
     """Vertex conditions for every model in Theta (``sense="certify"``) or for some model, row by row
     (``sense="expand"``, the paper's expanded set, eq. nonreachableCondition), for all tiles/facets.
@@ -544,8 +549,9 @@ def robust_facet_reachability(tiles_lo, tiles_hi, centers: ModelBatch, eps, inpu
 
 
 def facet_reachability(tiles_lo, tiles_hi, models: ModelBatch, input_box: Box, *, exit_margin=0.05,
-                       side_margin=0.05, remainder=0.0, rule: str = "balanced",
-                       gamma: float = 1.0, robust_fraction: float = 0.5) -> FacetReachability:
+                       side_margin=0.05, remainder=0.0, rule: str = DEFAULT_RULE,
+                       gamma: float = DEFAULT_GAMMA, robust_fraction: float = DEFAULT_ROBUST_FRACTION,
+                       ) -> FacetReachability:
     """Known-model facet reachability of T box tiles (paper eqs. reachOriginal1-4), all facets at once.
 
     ``tiles_lo``/``tiles_hi`` (T, n); ``models`` one affine model per tile; ``input_box`` the input

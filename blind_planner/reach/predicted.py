@@ -1,4 +1,4 @@
-"""Predicted facet reachability of unidentified tiles (paper §III-A; DESIGN §4, §7.2, §7.4).
+"""Predicted facet reachability of unidentified tiles (paper §III-A; docs/ARCHITECTURE.md §4.5, §9.2, §9.4).
 
 For a tile with model set Theta (Frobenius balls about a centre model written about the tile's
 centre, :func:`models.predicted_model_set`), each facet gets a label:
@@ -12,7 +12,7 @@ centre, :func:`models.predicted_model_set`), each facet gets a label:
   ``exit >= 0, side <= 0`` of the strict conditions is tested, which is conservative).
 * ``UNCERTAIN`` otherwise.
 
-``mode`` (``bound`` in the lower-level functions) chooses how the input norm enters (DESIGN §7.4):
+``mode`` (``bound`` in the lower-level functions) chooses how the input norm enters (docs/ARCHITECTURE.md §9.4):
 
 * ``"l2"`` (default): ``eps_B ||u||_2``, consistent with the blind-tile volume maximisation.
   ``||u||_2`` is not linear; it is replaced by a piecewise-affine *upper* bound (affine
@@ -22,7 +22,7 @@ centre, :func:`models.predicted_model_set`), each facet gets a label:
 * ``"paper"``: the paper's sign configurations, ``eps_B ||n|| sgn(u)^T u = eps_B ||u||_1`` on each
   orthant (2^m cells), kept for comparison.
 
-References (DESIGN §4): ``"nearest"`` builds Theta from the nearest identified tile;
+References (docs/ARCHITECTURE.md §4.5): ``"nearest"`` builds Theta from the nearest identified tile;
 ``"intersection"`` uses every identified tile: the truth lies in all their Thetas, so a facet is
 certified if certified under *any* single reference and excluded if excluded under any (references
 are visited nearest first; a decided facet is not tested again).
@@ -39,13 +39,25 @@ import numpy as np
 
 from blind_planner.errors import ShapeError
 from blind_planner.geometry.boxes import Box
-from blind_planner.reach.facet import TOL, FacetReachability, ModelBatch, robust_facet_reachability
+from blind_planner.reach.facet import (
+    DEFAULT_CELLS_PER_AXIS,
+    DEFAULT_GAMMA,
+    DEFAULT_ROBUST_FRACTION,
+    DEFAULT_RULE,
+    TOL,
+    FacetReachability,
+    ModelBatch,
+    robust_facet_reachability,
+)
 
 CERTIFIED = 1
 UNCERTAIN = 0
 EXCLUDED = -1
 
 REFERENCES = ("nearest", "intersection")
+#: Identified references the intersection visits, nearest first (docs/ARCHITECTURE.md §4.5): on the case
+#: study no label was gained beyond the 4 nearest, and each extra rank costs a pass over the undecided facets.
+MAX_REFERENCES = 8
 
 
 @dataclass(frozen=True)
@@ -104,7 +116,7 @@ def predicted_model_sets(tiles_lo, tiles_hi, references: ModelBatch, L_df: float
     ``pairs`` (P, 2) int ``[tile, reference]`` (default: every tile with every reference, tile-major).
     The centre model is the reference recentred at the tile centre ``x_to``
     (``c~ = c + A (x_to - x_ref)``); radii (paper eq. dynamicsBounds): ``eps_A = L_df d``,
-    ``eps_B = L_g d``, ``eps_c = 1/2 L_df d^2`` (``eps_mode="centered"``, DESIGN §7.2) or
+    ``eps_B = L_g d``, ``eps_c = 1/2 L_df d^2`` (``eps_mode="centered"``, docs/ARCHITECTURE.md §9.2) or
     ``+ L_df d ||x_to||`` (``"paper"``), ``d = ||x_to - x_ref||``. Returns ``(centres, eps (P, 3))``.
     """
     lo = np.asarray(tiles_lo, dtype=float)
@@ -128,8 +140,9 @@ def predicted_model_sets(tiles_lo, tiles_hi, references: ModelBatch, L_df: float
 
 
 def label_facets(tiles_lo, tiles_hi, centers: ModelBatch, eps, input_box: Box, *, bound: str = "l2",
-                 cells_per_axis: int = 2, exit_margin=0.05, side_margin=0.05, remainder=0.0,
-                 rule: str = "balanced", gamma: float = 1.0, robust_fraction: float = 0.5,
+                 cells_per_axis: int = DEFAULT_CELLS_PER_AXIS, exit_margin=0.05, side_margin=0.05, remainder=0.0,
+                 rule: str = DEFAULT_RULE, gamma: float = DEFAULT_GAMMA,
+                 robust_fraction: float = DEFAULT_ROBUST_FRACTION,
                  eps_origin=None, facet_mask=None) -> tuple[FacetReachability, np.ndarray]:
     """Exclude and certify under one Theta per row: returns ``(certificate, excluded (T, 2n))``.
 
@@ -153,7 +166,7 @@ def label_facets(tiles_lo, tiles_hi, centers: ModelBatch, eps, input_box: Box, *
 
 
 def predicted_reachability(tiles_lo, tiles_hi, references: ModelBatch, input_box: Box, L_df: float, L_g: float,
-                           *, reference: str = "nearest", max_references: int | None = 8,
+                           *, reference: str = "nearest", max_references: int | None = MAX_REFERENCES,
                            eps_mode: str = "centered", mode: str = "l2", larger_than_entry=None,
                            **kwargs) -> PredictedReachability:
     """Label every facet of T unidentified tiles from R identified models (paper §III-A).

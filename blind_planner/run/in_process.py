@@ -23,7 +23,7 @@ from blind_planner.cores.identification import IdentificationCore
 from blind_planner.cores.planner import PlannerCore
 from blind_planner.cores.planner import status_level as planner_status_level
 from blind_planner.cores.sim import SimCore
-from blind_planner.errors import ConfigError
+from blind_planner.cores.sim_stepper import ApplyCommand, SimStepper
 from blind_planner.run.recording import write_json_atomic
 from blind_planner.run.results import RunResult
 from blind_planner.run.tracker import RunTracker
@@ -74,7 +74,7 @@ def run_closed_loop(scenario: Scenario, max_steps: int | None = None, progress=N
     ctrl = ControllerCore(scenario)
     tracker = RunTracker(scenario, out_dir, lag_steps=1)
     workspace = scenario.workspace
-    k_max = int(np.floor(float(scenario["sim.max_sim_time"]) / scenario.dt + 1e-9))
+    k_max = scenario.max_steps   # the time limit's one rule (the simulator node and the tracker use it too)
     if max_steps is not None:
         k_max = min(k_max, max_steps)
     rows: list[StepRecord] = []
@@ -83,19 +83,18 @@ def run_closed_loop(scenario: Scenario, max_steps: int | None = None, progress=N
     abstraction = policy = None
     sim = None
     try:
-        for stamp, goal in scenario.goal_changes:   # what the orchestrator publishes on goal_pose, stamped
-            ident.request_goal(goal, stamp)
-            reason, scheduled = planner.request_goal(goal, stamp)
-            if reason is not None:   # validation rejects these; a goal nobody checked is a bug
-                raise ConfigError("goal_changes", reason)
+        for scheduled in planner.goals.scheduled:   # the scenario's goal changes, queued by each core
             tracker.on_status(_status("ssp_planner", scheduled.effective_ns,
-                                      {"event": "goal_accepted", "goal": goal.tolist(),
+                                      {"event": "goal_accepted", "goal": scheduled.goal.tolist(),
                                        "requested_ns": scheduled.requested_ns, "late": scheduled.late,
                                        "wall_clock": scheduled.wall_clock}))
         sim = SimCore(scenario.dynamics(), scenario.start, scenario.dt, altitude=float(scenario["sim.altitude"]),
                       tracking=scenario["sim.tracking"])
-        for k in range(k_max + 1):
-            t_ns = k * dt_ns
+        # the simulator node's stepping rules (lockstep; no peers to wait for, no resends)
+        stepper = SimStepper(dt_ns, k_max, scenario.m)
+        stepper.start()
+        while not stepper.finished:
+            t_ns = stepper.t_ns
             x_true = sim.x.copy()
             tracker.on_pose(t_ns, x_true)
             if not workspace.contains(x_true):
@@ -132,7 +131,9 @@ def run_closed_loop(scenario: Scenario, max_steps: int | None = None, progress=N
                 break
             if progress is not None:
                 progress(t_ns * 1e-9, out.tile, out.mode.value, not decision.observed)
-            sim.step(out.u)
+            for action in stepper.on_command(t_ns, out.u):   # apply u for step k; then step k+1 or the end
+                if isinstance(action, ApplyCommand) and action.integrate:
+                    sim.step(action.u)
             u_prev = out.u
         else:
             if max_steps is not None and not tracker.ended:

@@ -20,25 +20,28 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import String
 
 from blind_planner import topics
-from blind_planner.errors import MessageError
 from blind_planner.nodes import common as c
 from blind_planner.run.recording import BagWriter
 from blind_planner.run.tracker import RunTracker
 from blind_planner.scenario.config import Scenario
-from msg_adapters import decode_json, pose_to_state, state_to_pose, twist_to_input
-from msg_adapters.stamps import stamp_to_ns
+from msg_adapters import (
+    ControllerState,
+    clock_to_ns,
+    controller_state_from_payload,
+    decode_controller_state,
+    decode_gate_tick,
+    decode_json,
+    is_controller_state,
+    pose_to_state,
+    state_to_pose,
+    twist_to_input,
+)
+from msg_adapters.errors import MessageError
 
 
 def msgtype_name(cls: type) -> str:
     """``geometry_msgs.msg.PoseStamped`` class -> ``geometry_msgs/msg/PoseStamped``."""
     return f"{cls.__module__.split('.')[0]}/msg/{cls.__name__}"
-
-
-def _int_field(data: dict, key: str, topic: str) -> int:
-    v = data.get(key)
-    if not isinstance(v, int) or isinstance(v, bool) or v < 0:
-        raise MessageError(f"{key} must be a non-negative integer, got {v!r}", topic)
-    return v
 
 
 def _topic_table() -> list[tuple[str, type, str, str]]:
@@ -62,6 +65,9 @@ def _topic_table() -> list[tuple[str, type, str, str]]:
     ]
 
 
+#: What a handler may raise on a bad message (decoding, or the tracker on a well-formed but odd
+#: payload): the message is counted as rejected and logged, never the end of the orchestrator.
+_REJECTED = (MessageError, LookupError, TypeError, ValueError, AttributeError, ArithmeticError)
 #: goal_pose gets a volatile subscription beside the latched one: only it matches volatile publishers.
 #: The run record's streams (status, controller_state, gate_tick, applied_cmd): volatile (any
 #: publisher) and transient local (the history our nodes keep, RECORD_QOS).
@@ -109,14 +115,14 @@ class RunMonitor(Node):
                 return
             try:
                 handler(deserialize_message(data, cls), topic)
-            except (MessageError, ValueError, TypeError) as exc:
+            except _REJECTED as exc:
                 self.tracker.note_rejected(topic, str(exc))
                 self.get_logger().warning(f"rejected a message on {topic}: {exc}", throttle_duration_sec=5.0)
         return callback
 
     # decoders -> tracker
     def _on_clock(self, msg: Clock, topic: str) -> None:
-        self.tracker.on_clock(stamp_to_ns(msg.clock))
+        self.tracker.on_clock(clock_to_ns(msg))
 
     def _on_ground_truth(self, msg: PoseStamped, topic: str) -> None:
         x, stamp = pose_to_state(msg, self.scenario.n, topic=topic)
@@ -127,24 +133,19 @@ class RunMonitor(Node):
         self.tracker.on_cmd(stamp, u)
 
     def _on_gate_tick(self, msg: String, topic: str) -> None:
-        data = decode_json(msg, "blind_planner/tick", topic)
-        observed = data.get("observed")
-        if not isinstance(observed, bool):
-            raise MessageError(f"observed must be true or false, got {observed!r}", topic)
-        self.tracker.on_tick(_int_field(data, "stamp_ns", topic), observed, bool(data.get("dropped", False)))
+        tick = decode_gate_tick(msg, topic)
+        self.tracker.on_tick(tick.stamp_ns, tick.observed, tick.dropped)
 
     def _on_controller_state(self, msg: String, topic: str) -> None:
-        self._controller_state(decode_json(msg, "blind_planner/status", topic), topic)
+        self._controller_state(decode_controller_state(msg, topic))
 
-    def _controller_state(self, data: dict, topic: str) -> None:
-        blind = data.get("tile_blind")
-        self.tracker.on_controller_state(_int_field(data, "stamp_ns", topic), data.get("tile"), data.get("mode"),
-                                         None if blind is None else bool(blind))
+    def _controller_state(self, state: ControllerState) -> None:
+        self.tracker.on_controller_state(state.stamp_ns, state.tile, state.mode, state.tile_blind)
 
     def _on_status(self, msg: String, topic: str) -> None:
         data = decode_json(msg, "blind_planner/status", topic)
-        if data.get("kind") == "controller_state":
-            self._controller_state(data, topic)
+        if is_controller_state(data):
+            self._controller_state(controller_state_from_payload(data, topic))
         else:
             self.tracker.on_status(data)
 

@@ -49,7 +49,8 @@ class RunTracker:
         self.tolerance = float(scenario["target_tolerance"])
         self.blind_boxes = scenario.blind_regions
         self.dt_ns = scenario.period_ns
-        self.max_ns = scenario.max_sim_time_ns
+        #: stamp of the last step (Scenario.max_steps): a pose stamped there or later ends the run
+        self.max_ns = scenario.max_stamp_ns
         self.events = EventLog(None if out_dir is None else self.out_dir / "events.jsonl")
         kw = {} if lag_steps is None else {"lag_steps": lag_steps}
         self.trajectory = TrajectoryWriter(None if out_dir is None else self.out_dir / "trajectory.csv",
@@ -143,7 +144,8 @@ class RunTracker:
             self.events.emit("target_reached", stamp, position=x.tolist())
             self.end(RunResult.SUCCEEDED, stamp=stamp)
         elif stamp >= self.max_ns:
-            self.end(RunResult.TIMEOUT, f"sim time reached sim.max_sim_time = {self.max_ns / 1e9:g} s", stamp)
+            limit = float(self.scenario["sim.max_sim_time"])
+            self.end(RunResult.TIMEOUT, f"sim time reached sim.max_sim_time = {limit:g} s", stamp)
 
     def on_cmd(self, stamp: int, u: np.ndarray) -> None:
         """Command the simulator applied over [stamp, stamp + dt)."""

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import copy
 import math
+import re
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,7 +48,13 @@ DEFAULTS: dict[str, Any] = {
         "schedule": "robust",        # robust (ours) | paper (eq. openLoopcontroller)
         "n_samples": 10000,
         "failure_cost": 1000.0,
+        # Base seed of the blind-tile Monte Carlo; each (tile, facet) gets its own stream
+        # (blind_planner.abstraction.builder.blind_facet_seed).
         "seed": 0,
+        # Exit margin (m/s) of the blind tiles' vertex conditions (paper eq. bigOptimization): the
+        # certified minimum exit speed, so the time bound is T = width / blind_exit_margin. Larger
+        # than reachability.exit_margin because nothing corrects a blind crossing.
+        "blind_exit_margin": 0.1,
     },
     "reachability": {"exit_margin": 0.05, "side_margin": 0.05, "bounds_reference": "intersection"},
     "identification": {"min_samples": 6, "excitation_amplitude": 1.0, "max_condition": 1.0e3,
@@ -69,6 +76,26 @@ DEFAULTS: dict[str, Any] = {
 }
 
 REQUIRED = ("workspace", "input_bounds", "start", "target")
+
+# Resource bounds checked before any process starts (docs/ARCHITECTURE.md §6.1): a scenario that
+# passes validation cannot exhaust memory or hang a node by its size alone.
+#: Largest scenario file read (bytes); the shipped ones are about 2 KiB.
+MAX_FILE_BYTES = 1 << 20
+#: Deepest YAML nesting and most YAML nodes (aliases counted as often as they are expanded).
+MAX_YAML_DEPTH = 32
+MAX_YAML_NODES = 100_000
+#: Most tiles of side h_min that may cover the workspace (the partition's worst case).
+MAX_FINE_TILES = 100_000
+#: Control rate bounds (Hz): the period is an integer number of nanoseconds, at least 1 ms.
+MIN_RATE_HZ, MAX_RATE_HZ = 0.1, 1000.0
+#: Most Monte-Carlo samples per blind-tile facet (memory grows linearly with it).
+MAX_N_SAMPLES = 1_000_000
+#: State dimensions the simulator supports (planar n = 2; n = 3 flies at the state's z).
+SIM_DIMENSIONS = (1, 2, 3)
+#: Longest run (sim seconds): about 11.6 days.
+MAX_SIM_TIME_S = 1e6
+#: Longest value text echoed in an error message (characters), and the longest scenario name.
+MAX_ECHO = 200
 #: goal_pose's history depth (nodes.common.GOAL_DEPTH) minus the target.
 MAX_GOAL_CHANGES = 63
 
@@ -81,8 +108,8 @@ _ENUMS = {
 }
 _POSITIVE = ("target_tolerance", "partition.coarse_size", "partition.h_min", "exploration.C_u",
              "exploration.beta_u", "control.rate_hz", "control.blind_watchdog_s", "sim.max_sim_time",
-             "sim.command_timeout_s", "sim.altitude", "risk.failure_cost", "identification.excitation_amplitude",
-             "identification.max_condition")
+             "sim.command_timeout_s", "sim.altitude", "risk.failure_cost", "risk.blind_exit_margin",
+             "identification.excitation_amplitude", "identification.max_condition")
 _NON_NEGATIVE = ("lipschitz.L_df", "lipschitz.L_g", "risk.lambda", "sim.real_time_factor", "gate.noise_std",
                  "reachability.exit_margin", "reachability.side_margin")
 _INTEGERS = ("risk.n_samples", "risk.seed", "sim.seed", "gate.seed", "identification.min_samples",
@@ -97,12 +124,20 @@ class ScenarioError(ConfigError):
     def __init__(self, problems: list[tuple[str, str]], source: str = ""):
         self.problems = problems
         where = f" in {source}" if source else ""
+        problems = [(_clip(k), _clip(r, 4 * MAX_ECHO)) for k, r in problems]
+        self.problems = problems
         lines = [f"invalid scenario{where}:"] + [f"  {k or '<root>'}: {r}" for k, r in problems]
         ConfigError.__init__(self, problems[0][0] if problems else "", "\n".join(lines))
         self.args = ("\n".join(lines),)
 
     def __str__(self) -> str:
         return self.args[0]
+
+
+def _clip(text: str, limit: int = MAX_ECHO) -> str:
+    """``text`` cut to ``limit`` characters, so a huge value is never echoed whole."""
+    text = str(text)
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
 
 
 def _get(d: dict, path: str) -> Any:
@@ -133,8 +168,22 @@ def _merge_defaults(raw: dict, defaults: dict, prefix: str, problems: list) -> d
     return out
 
 
+def _get_number(d: dict, path: str) -> float | None:
+    """The number at ``path`` if it is a finite number there, else None."""
+    try:
+        v = _get(d, path)
+    except (KeyError, TypeError):
+        return None
+    return float(v) if _is_number(v) else None
+
+
 def _is_number(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(float(v))
+    if not isinstance(v, (int, float)) or isinstance(v, bool):
+        return False
+    try:
+        return math.isfinite(float(v))
+    except OverflowError:  # an int beyond float range
+        return False
 
 
 def _check_box(value: Any, path: str, problems: list, n: int | None = None) -> np.ndarray | None:
@@ -190,6 +239,27 @@ def _check_goal_changes(changes: Any, n: int, ws: np.ndarray, blind: list[np.nda
             problems.append((f"{path}.goal", reason))
 
 
+_DYNAMICS_CHECKS: dict[tuple, tuple[int, tuple[str, str] | None]] = {}
+
+
+def _check_dynamics(key: str, spec: Any, n: int, workspace: tuple | None) -> tuple[int, tuple[str, str] | None]:
+    """``(m, problem or None)`` for a dynamics spec; remembered by ``(key, n, workspace)`` (``key``: the
+    spec's repr) for the last few specs, since compiling the expressions dominates validation time."""
+    from blind_planner.models.true_dynamics import ControlAffineDynamics
+
+    cache_key = (key, n, workspace)
+    if cache_key not in _DYNAMICS_CHECKS:
+        try:
+            dyn = ControlAffineDynamics.from_spec(spec, n)
+            result = dyn.m, None if workspace is None else dyn.first_nonfinite(np.asarray(workspace))
+        except ConfigError as exc:
+            result = 0, (exc.key_path, exc.reason)
+        if len(_DYNAMICS_CHECKS) >= 32:
+            _DYNAMICS_CHECKS.pop(next(iter(_DYNAMICS_CHECKS)))
+        _DYNAMICS_CHECKS[cache_key] = result
+    return _DYNAMICS_CHECKS[cache_key]
+
+
 def validate(raw: Any, source: str = "") -> dict:
     """Return the resolved scenario (defaults filled in) or raise ScenarioError listing every problem."""
     problems: list[tuple[str, str]] = []
@@ -225,15 +295,37 @@ def validate(raw: Any, source: str = "") -> dict:
     if sim.get("lockstep") is False and _is_number(sim.get("real_time_factor")) and sim["real_time_factor"] == 0:
         problems.append(("sim.lockstep", "false needs sim.real_time_factor > 0 (real-time mode); "
                                          "real_time_factor 0 means lockstep"))
-    check(("name",), lambda v: isinstance(v, str) and v != "", "must be a non-empty string")
+    check(("name",), lambda v: isinstance(v, str) and 0 < len(v) <= MAX_ECHO,
+          f"must be a non-empty string of at most {MAX_ECHO} characters")
+    check(("sim.max_sim_time",), lambda v: not _is_number(v) or v <= MAX_SIM_TIME_S,
+          f"must be at most {MAX_SIM_TIME_S:g} s")
     for path, allowed in _ENUMS.items():
         check((path,), lambda v, a=allowed: v in a, f"must be one of {list(allowed)}")
     check(("risk.n_samples",), lambda v: not isinstance(v, int) or v >= 100, "must be at least 100")
+    check(("risk.n_samples",), lambda v: not isinstance(v, int) or v <= MAX_N_SAMPLES,
+          f"must be at most {MAX_N_SAMPLES}")
+    check(("control.rate_hz",), lambda v: not _is_number(v) or v <= 0 or MIN_RATE_HZ <= v <= MAX_RATE_HZ,
+          f"must be between {MIN_RATE_HZ:g} and {MAX_RATE_HZ:g} Hz")
     for path, low in _AT_LEAST.items():
         check((path,), lambda v, lo=low: not isinstance(v, int) or v >= lo, f"must be at least {low}")
 
     ws = _check_box(sc.get("workspace"), "workspace", problems) if "workspace" in sc else None
+    if ws is not None and ws.shape[0] not in SIM_DIMENSIONS:
+        problems.append(("workspace", f"the simulator supports {list(SIM_DIMENSIONS)} state dimensions, "
+                                      f"got {ws.shape[0]}"))
+        ws = None
     n = ws.shape[0] if ws is not None else None
+    if n is not None and n != 2 and sim.get("tracking") == "dynamic":
+        problems.append(("sim.tracking", f"dynamic tracking needs a planar state (n = 2), got n = {n}"))
+    h_min = _get(sc, "partition.h_min") if isinstance(sc.get("partition"), dict) else None
+    if ws is not None and _is_number(h_min) and h_min > 0:
+        fine = float(np.prod(np.ceil((ws[:, 1] - ws[:, 0]) / h_min)))
+        if fine > MAX_FINE_TILES:
+            problems.append(("partition.h_min", f"{h_min:g} m would allow {fine:.3g} tiles on this workspace; "
+                                                f"at most {MAX_FINE_TILES} (raise h_min)"))
+    rate, max_t = _get_number(sc, "control.rate_hz"), _get_number(sc, "sim.max_sim_time")
+    if rate and max_t and MIN_RATE_HZ <= rate and max_t < 1.0 / rate:
+        problems.append(("sim.max_sim_time", f"{max_t:g} s is shorter than one control period ({1.0 / rate:g} s)"))
     ub = _check_box(sc.get("input_bounds"), "input_bounds", problems) if "input_bounds" in sc else None
     if ub is not None and not np.all((ub[:, 0] <= 0) & (ub[:, 1] >= 0)):
         problems.append(("input_bounds", "the input box must contain u = 0 (the hover command)"))
@@ -263,14 +355,13 @@ def validate(raw: Any, source: str = "") -> dict:
                                           "requires start and target in the observed region"))
         _check_goal_changes(sc.get("goal_changes"), n, ws, blind, sc, problems)
         if ub is not None and "dynamics" not in bad_paths:
-            from blind_planner.models.true_dynamics import ControlAffineDynamics
-            try:
-                dyn = ControlAffineDynamics.from_spec(sc["dynamics"], n)
-                if dyn.m != ub.shape[0]:
-                    problems.append(("input_bounds", f"wrong shape: dynamics has m = {dyn.m} inputs but "
-                                                     f"input_bounds has {ub.shape[0]} pairs"))
-            except ConfigError as exc:
-                problems.append((exc.key_path, exc.reason))
+            m, dynamics_problem = _check_dynamics(repr(sc["dynamics"]), sc["dynamics"], n,
+                                                  tuple(map(tuple, ws.tolist())) if ws is not None else None)
+            if dynamics_problem is not None:
+                problems.append(dynamics_problem)
+            elif m != ub.shape[0]:
+                problems.append(("input_bounds", f"wrong shape: dynamics has m = {m} inputs but "
+                                                 f"input_bounds has {ub.shape[0]} pairs"))
         ps = sc.get("partition", {})
         if _is_number(ps.get("h_min")) and _is_number(ps.get("coarse_size")) and ps["h_min"] > ps["coarse_size"]:
             problems.append(("partition.h_min", f"h_min {ps['h_min']} exceeds coarse_size {ps['coarse_size']}"))
@@ -290,8 +381,13 @@ def parse_override(text: str) -> tuple[str, Any]:
     try:
         parsed = yaml.safe_load(value)
     except yaml.YAMLError as exc:
-        raise ConfigError(key, f"value {value!r} is not valid YAML: {exc}") from None
+        raise ConfigError(key, f"value {_clip(repr(value))} is not valid YAML: {exc}") from None
+    if isinstance(parsed, str) and _FLOAT_TEXT.fullmatch(parsed.strip()):
+        parsed = float(parsed)  # YAML 1.1 reads "1e5" (no dot) as a string; a user means the number
     return key, parsed
+
+
+_FLOAT_TEXT = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")
 
 
 def apply_overrides(raw: dict, overrides: list[str]) -> dict:
@@ -308,16 +404,61 @@ def apply_overrides(raw: dict, overrides: list[str]) -> dict:
     return out
 
 
+def _check_yaml_shape(text: str, where: str) -> None:
+    """Refuse YAML nested deeper than MAX_YAML_DEPTH or with more than MAX_YAML_NODES nodes once its
+    aliases are expanded (an alias bomb), from the event stream, before anything is built."""
+    depth, total = 0, 0
+    sizes: dict[str, int] = {}
+    open_collections: list[tuple[str | None, int]] = []  # (anchor, total when it opened)
+    for event in yaml.parse(text, Loader=yaml.SafeLoader):
+        if isinstance(event, yaml.AliasEvent):
+            total += sizes.get(event.anchor, 1)
+        elif isinstance(event, (yaml.ScalarEvent, yaml.SequenceStartEvent, yaml.MappingStartEvent)):
+            total += 1
+            if isinstance(event, yaml.ScalarEvent):
+                if event.anchor:
+                    sizes[event.anchor] = 1
+            else:
+                depth += 1
+                open_collections.append((event.anchor, total - 1))
+                if depth > MAX_YAML_DEPTH:
+                    raise ConfigError("", f"{where} is nested deeper than {MAX_YAML_DEPTH} levels")
+        elif isinstance(event, (yaml.SequenceEndEvent, yaml.MappingEndEvent)):
+            depth -= 1
+            anchor, start = open_collections.pop()
+            if anchor:
+                sizes[anchor] = total - start
+        if total > MAX_YAML_NODES:
+            raise ConfigError("", f"{where} has more than {MAX_YAML_NODES} YAML nodes once its aliases "
+                                  "are expanded (an alias bomb?)")
+
+
 def read_yaml(path: str | Path) -> Any:
+    """Read a scenario file: at most MAX_FILE_BYTES of UTF-8 YAML, bounded in depth and size."""
     path = Path(path)
     try:
-        text = path.read_text()
+        with path.open("rb") as fh:
+            data = fh.read(MAX_FILE_BYTES + 1)
     except OSError as exc:
         raise ConfigError("", f"cannot read scenario file {path}: {exc.strerror}") from None
+    if len(data) > MAX_FILE_BYTES:
+        raise ConfigError("", f"scenario file {path} is larger than {MAX_FILE_BYTES} bytes")
     try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError("", f"scenario file {path} is not UTF-8 text (byte {exc.start})") from None
+    return parse_yaml(text, str(path))
+
+
+def parse_yaml(text: str, where: str = "scenario") -> Any:
+    """YAML text to data with the bounds of :func:`read_yaml`; ConfigError for anything wrong."""
+    try:
+        _check_yaml_shape(text, where)
         return yaml.safe_load(text)
     except yaml.YAMLError as exc:
-        raise ConfigError("", f"{path} is not valid YAML: {exc}") from None
+        raise ConfigError("", f"{where} is not valid YAML: {_clip(str(exc), 4 * MAX_ECHO)}") from None
+    except (RecursionError, MemoryError, ValueError, OverflowError) as exc:
+        raise ConfigError("", f"{where} cannot be read as YAML ({type(exc).__name__})") from None
 
 
 @dataclass(frozen=True)
@@ -385,6 +526,22 @@ class Scenario:
     def max_sim_time_ns(self) -> int:
         """``sim.max_sim_time`` in integer nanoseconds (the run's sim-time horizon)."""
         return int(round(float(self.data["sim"]["max_sim_time"]) * 1e9))
+
+    @property
+    def max_steps(self) -> int:
+        """The run's time limit as a step index: the first step ``k`` with ``k * period_ns >= max_sim_time_ns``.
+
+        ``ceil(max_sim_time_ns / period_ns)`` in integer arithmetic. Step ``max_steps`` is the last pose
+        published and checked (the run ends there as a timeout unless it ended before), so a run
+        integrates at most ``max_steps`` control periods. The simulator node, the in-process loop and
+        the run tracker all use this one rule.
+        """
+        return -(-self.max_sim_time_ns // self.period_ns)
+
+    @property
+    def max_stamp_ns(self) -> int:
+        """Stamp of step :attr:`max_steps` (ns): the time-limit stamp of every run."""
+        return self.max_steps * self.period_ns
 
     @property
     def dt(self) -> float:

@@ -13,10 +13,18 @@ message happened to arrive:
 The planner (goal tile of the SSP, paper §IV-C) switches at that step; the identification node
 (partition refined toward the goal, paper §III-B) at that step or, while it has no pose, at the
 next step with one.
+
+The scenario's own ``goal_changes`` are queued from the scenario when a node starts
+(:meth:`GoalSchedule.for_scenario`), not from their messages: a node whose ``goal_pose``
+subscription matches the orchestrator's publisher late (discovery under CPU load) still switches
+at the scheduled step, so a lockstep run with goal changes is a function of its scenario. The
+orchestrator still publishes them on ``goal_pose`` (for viewers and the bag); a message that repeats
+a scheduled change is recognised and ignored (``ScheduledGoal.duplicate``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -54,6 +62,7 @@ class ScheduledGoal:
     requested_ns: int
     late: bool            # a step at or after the requested stamp had already been processed
     wall_clock: bool      # the stamp was beyond the run's horizon (read as unset)
+    duplicate: bool = False  # repeats a goal change the scenario already scheduled (nothing queued)
 
 
 class GoalSchedule:
@@ -61,7 +70,7 @@ class GoalSchedule:
 
     The node calls :meth:`due` once per step it processes (that is how the schedule knows which
     steps are done) and :meth:`request` for every goal that arrives. ``horizon_ns``: stamps beyond
-    it are not sim time (``sim.max_sim_time``).
+    it are not sim time (the last step's stamp, ``Scenario.max_stamp_ns``).
     """
 
     def __init__(self, period_ns: int, workspace: Box, blind_regions: Sequence[Box] = (),
@@ -73,12 +82,29 @@ class GoalSchedule:
         self.processed_ns: int | None = None     # the last step processed (None: none yet)
         self._pending: list[tuple[int, int, ScheduledGoal]] = []
         self._arrivals = 0
+        #: The scenario's goal changes, queued at start (see the module docstring).
+        self.scheduled: list[ScheduledGoal] = []
+        self._scheduled_keys: dict[tuple, ScheduledGoal] = {}
 
     @classmethod
     def for_scenario(cls, scenario) -> GoalSchedule:
         """The schedule of a node running ``scenario`` (a :class:`~blind_planner.scenario.config.Scenario`)."""
-        return cls(scenario.period_ns, scenario.workspace, scenario.blind_regions,
-                   horizon_ns=scenario.max_sim_time_ns)
+        schedule = cls(scenario.period_ns, scenario.workspace, scenario.blind_regions,
+                       horizon_ns=scenario.max_stamp_ns)
+        for stamp_ns, goal in scenario.goal_changes:
+            schedule.schedule(goal, stamp_ns)
+        return schedule
+
+    def schedule(self, goal, stamp_ns: int) -> ScheduledGoal:
+        """Queue a goal change known before the run (a scenario's ``goal_changes``), once."""
+        item = self.offer(goal, stamp_ns)
+        self.scheduled.append(item)
+        self._scheduled_keys[self._key(goal, stamp_ns)] = item
+        return item
+
+    @staticmethod
+    def _key(goal, stamp_ns: int) -> tuple:
+        return int(stamp_ns), tuple(float(v) for v in np.asarray(goal, dtype=float).ravel())
 
     @property
     def next_step_ns(self) -> int:
@@ -89,6 +115,9 @@ class GoalSchedule:
         reason = goal_problem(goal, self.workspace, self.blind_regions)
         if reason is not None:
             return reason, None
+        known = self._scheduled_keys.get(self._key(goal, stamp_ns))
+        if known is not None:
+            return None, dataclasses.replace(known, duplicate=True)
         return None, self.offer(goal, stamp_ns)
 
     def offer(self, goal, stamp_ns: int) -> ScheduledGoal:

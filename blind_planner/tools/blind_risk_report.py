@@ -1,7 +1,7 @@
-"""Blind-tile risk report on a representative case-study setup (DESIGN §7.5, §7.6, §7.8).
+"""Blind-tile risk report on a representative case-study setup (docs/ARCHITECTURE.md §9.5, §9.6, §9.8).
 
 Blind region ``[-2, 1] x [-1, 3]`` refined into 1 m tiles; Theta of every blind tile predicted
-(centred form, DESIGN §7.2) from the TRUE linearisation at the nearest observed 1 m tile centre just
+(centred form, docs/ARCHITECTURE.md §9.2) from the TRUE linearisation at the nearest observed 1 m tile centre just
 outside the region, with L_df = 0.045, L_g = 0.03. The truth is used here only to create the
 reference models an identification would produce, and to replay the schedules under the true
 nonlinear dynamics; the algorithms under test never see it.
@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from functools import partial
 
 import numpy as np
 
@@ -31,6 +32,7 @@ from blind_planner.blind.nominal_model import METHODS, select_nominal_model, wor
 from blind_planner.blind.schedule import Leg, OpenLoopSchedule, build_schedule
 from blind_planner.geometry.boxes import Box
 from blind_planner.models.affine import ModelSet, predicted_model_set
+from blind_planner.models.ode import rk4
 from blind_planner.models.true_dynamics import ControlAffineDynamics, true_affine_linearisation
 
 BLIND = ((-2.0, 1.0), (-1.0, 3.0))
@@ -69,12 +71,9 @@ def true_first_exit(dyn: ControlAffineDynamics, box: Box, schedule: OpenLoopSche
         u = schedule.input_at(t, hold=True)
         if k < len(schedule.nominal_states):
             dev = max(dev, float(np.linalg.norm(x - schedule.nominal_states[k])))
+        rhs = partial(dyn.velocity, u=u)
         for _ in range(substeps):
-            k1 = dyn.velocity(x, u)
-            k2 = dyn.velocity(x + 0.5 * h * k1, u)
-            k3 = dyn.velocity(x + 0.5 * h * k2, u)
-            k4 = dyn.velocity(x + h * k3, u)
-            x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            x = rk4(rhs, x, h)
             g = box.normals @ x - box.offsets
             if np.any(g > 0):
                 return int(np.argmax(g)), dev

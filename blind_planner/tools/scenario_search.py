@@ -1,7 +1,7 @@
 """Search for a case-study start / target / blind region where lambda flips the route.
 
-Goal (DESIGN §5): with everything else fixed, ``risk.lambda = 1`` crosses the blind region and
-``risk.lambda = 300`` goes around it and takes longer.
+Goal (the paper's result, docs/ARCHITECTURE.md §7.1): with everything else fixed, ``risk.lambda = 1``
+crosses the blind region and ``risk.lambda = 300`` goes around it and takes longer.
 
 Two stages:
 
@@ -225,7 +225,7 @@ def blind_action_survey(centers, dists, n_samples: int = 1000, h: float = 1.0, b
     dyn = s.dynamics()
     ib = s.input_box
     L_df, L_g = float(s["lipschitz.L_df"]), float(s["lipschitz.L_g"])
-    side, exitm = float(s["reachability.side_margin"]), max(float(s["reachability.exit_margin"]), 0.1)
+    side, exitm = float(s["reachability.side_margin"]), float(s["risk.blind_exit_margin"])
     rows = []
     for c in centers:
         c = np.asarray(c, dtype=float)

@@ -1,0 +1,229 @@
+"""The step nodes' side of the lockstep protocol, without ROS (docs/ARCHITECTURE.md §3).
+
+DDS delivers the inputs of step k (ticks, pose k, latched documents) in any order, across topics.
+Each step node (identification, ssp_planner, controller) must still process every step once, in
+stamp order, with inputs fixed by the protocol, so a run is a pure function of scenario and seed.
+:class:`StepJoiner` is that rule, shared by the three nodes: it buffers the inputs by stamp and
+hands out step k only once it is complete, prunes what is no longer needed, and keeps the outputs
+of processed steps to answer the simulator's resend of a step with the same messages.
+
+No rclpy and no ROS message types here: the node shells decode messages, feed the joiner, call
+their core and publish.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+
+class StampBuffer:
+    """Values keyed by integer-nanosecond stamp; the first value for a stamp wins."""
+
+    def __init__(self) -> None:
+        self._data: dict[int, Any] = {}
+
+    def put(self, stamp_ns: int, value: Any) -> bool:
+        """Keep ``value`` for ``stamp_ns`` unless the stamp already has one; True if it was kept."""
+        if stamp_ns in self._data:
+            return False
+        self._data[stamp_ns] = value
+        return True
+
+    def get(self, stamp_ns: int, default: Any = None) -> Any:
+        return self._data.get(stamp_ns, default)
+
+    def __contains__(self, stamp_ns: int) -> bool:
+        return stamp_ns in self._data
+
+    def latest_at_or_before(self, stamp_ns: int) -> Any:
+        """The value of the newest stamp ``<= stamp_ns``, or None."""
+        keys = [k for k in self._data if k <= stamp_ns]
+        return self._data[max(keys)] if keys else None
+
+    def prune_before(self, stamp_ns: int) -> None:
+        """Forget every stamp older than ``stamp_ns``."""
+        for k in [k for k in self._data if k < stamp_ns]:
+            del self._data[k]
+
+    def stamps(self) -> list[int]:
+        return sorted(self._data)
+
+
+class RepeatCache:
+    """The messages published for the last ``size`` steps, to re-send on a repeat."""
+
+    def __init__(self, size: int = 256) -> None:
+        self.size = size
+        self._data: OrderedDict[int, list] = OrderedDict()
+
+    def put(self, stamp_ns: int, messages: list) -> None:
+        self._data[stamp_ns] = messages
+        while len(self._data) > self.size:
+            self._data.popitem(last=False)
+
+    def get(self, stamp_ns: int) -> list | None:
+        return self._data.get(stamp_ns)
+
+
+@dataclass(frozen=True)
+class ReadyStep:
+    """The inputs of one step whose inputs are all in (what the node passes to its core)."""
+
+    stamp: int                          #: t_k, integer nanoseconds
+    ticks: Mapping[str, Mapping]        #: tick k of each required stream, by stream name
+    observed: bool                      #: the tick says pose k was published
+    pose: Any                           #: pose k when observed, else None
+    versions: Mapping[str, int]         #: document kind -> version the ticks name (0: none yet)
+    documents: Mapping[str, Any]        #: document kind -> that version's document (None for version 0)
+    previous: Any = None                #: the previous-step input (identification: cmd_vel k-1), or None
+
+
+class StepJoiner:
+    """Joins the inputs of each lockstep step and hands out complete steps in stamp order.
+
+    Step k (stamp ``next_stamp``) is ready when (docs/ARCHITECTURE.md §3):
+
+    * tick k of every stream in ``ticks`` is in;
+    * pose k is in, if tick k of ``observed_from`` says ``observed`` (``observed = false``: pose k
+      will never come, so the step goes on without it);
+    * for each document kind in ``documents`` (``kind -> (tick stream, version field)``) the
+      version that tick names is known (version 0 means "none yet" and needs nothing);
+    * with ``previous_input``, the input stamped t_{k-1} is in, when ``wait_for_previous``
+      (identification in lockstep: ``cmd_vel`` k-1); otherwise the newest one at or before
+      t_{k-1} is used, whatever has arrived (real-time mode).
+
+    Usage::
+
+        for step in joiner.ready():
+            outputs = ...              # call the core, publish
+            joiner.finish(step, outputs)
+
+    :meth:`finish` moves on to k+1, prunes what step k+1 no longer needs, and keeps ``outputs``
+    (the messages to re-send) for :meth:`repeated`. Inputs stamped before ``next_stamp`` belong to
+    steps already processed: :meth:`add_tick` and :meth:`add_pose` do not keep them.
+    """
+
+    #: How many versions of a document older than the newest one are kept (lockstep needs one).
+    KEEP_VERSIONS = 2
+
+    def __init__(self, period_ns: int, ticks: Sequence[str], *, observed_from: str | None = None,
+                 documents: Mapping[str, tuple[str, str]] | None = None, previous_input: bool = False,
+                 wait_for_previous: bool = True, repeat_size: int = 256) -> None:
+        if period_ns <= 0:
+            raise ValueError(f"StepJoiner: period_ns must be positive, got {period_ns}")
+        if not ticks:
+            raise ValueError("StepJoiner: at least one tick stream is required")
+        self.period_ns = int(period_ns)
+        self.observed_from = ticks[0] if observed_from is None else observed_from
+        self.doc_refs = dict(documents or {})
+        for stream in [self.observed_from] + [s for s, _ in self.doc_refs.values()]:
+            if stream not in ticks:
+                raise ValueError(f"StepJoiner: {stream!r} is not one of the tick streams {list(ticks)}")
+        self.next_stamp = 0
+        self._ticks = {name: StampBuffer() for name in ticks}
+        self._poses = StampBuffer()
+        self._docs: dict[str, dict[int, Any]] = {kind: {} for kind in self.doc_refs}
+        self.previous_input = previous_input
+        self.wait_for_previous = wait_for_previous
+        self._previous = StampBuffer()
+        self._repeats = RepeatCache(repeat_size)
+
+    # -- inputs ---------------------------------------------------------------------------------
+    def is_processed(self, stamp_ns: int) -> bool:
+        """True if step ``stamp_ns`` was already processed (an input for it is a repeat)."""
+        return stamp_ns < self.next_stamp
+
+    def add_tick(self, stream: str, stamp_ns: int, tick: Mapping) -> bool:
+        """Buffer tick ``stamp_ns`` of ``stream`` (the first one for a stamp wins).
+
+        False when the step is already processed: nothing is kept, and the node answers the repeat
+        with :meth:`repeated` (or ignores it).
+        """
+        if self.is_processed(stamp_ns):
+            return False
+        self._ticks[stream].put(stamp_ns, tick)
+        return True
+
+    def add_pose(self, stamp_ns: int, x: Any) -> bool:
+        """Buffer pose ``stamp_ns``; False (not kept) when the step is already processed."""
+        if self.is_processed(stamp_ns):
+            return False
+        self._poses.put(stamp_ns, x)
+        return True
+
+    def add_input(self, stamp_ns: int, u: Any) -> None:
+        """Buffer the per-step input read one step later (``cmd_vel``); the first one for a stamp wins."""
+        self._previous.put(stamp_ns, u)
+
+    def add_document(self, kind: str, version: int, doc: Any) -> None:
+        """Keep version ``version`` of a latched document, forgetting those more than
+        :data:`KEEP_VERSIONS` behind it (a step never names an older one: §3 "Determinism")."""
+        store = self._docs[kind]
+        for v in [v for v in store if v < version - self.KEEP_VERSIONS]:
+            del store[v]
+        store[version] = doc
+
+    def document(self, kind: str, version: int) -> Any:
+        """The kept document ``kind`` of ``version``, or None."""
+        return self._docs[kind].get(version)
+
+    # -- steps ----------------------------------------------------------------------------------
+    def pending(self) -> ReadyStep | None:
+        """Step ``next_stamp`` if all its inputs are in, else None (does not move on)."""
+        stamp = self.next_stamp
+        if any(stamp not in buf for buf in self._ticks.values()):
+            return None
+        ticks = {name: buf.get(stamp) for name, buf in self._ticks.items()}
+        observed = bool(ticks[self.observed_from]["observed"])
+        if observed and stamp not in self._poses:
+            return None
+        previous = None
+        if self.previous_input:
+            prev = stamp - self.period_ns
+            if prev >= 0 and prev not in self._previous and self.wait_for_previous:
+                return None
+            if prev >= 0:
+                previous = self._previous.get(prev)
+                if previous is None:
+                    previous = self._previous.latest_at_or_before(prev)
+        versions = {kind: int(ticks[stream][field]) for kind, (stream, field) in self.doc_refs.items()}
+        if any(v and v not in self._docs[kind] for kind, v in versions.items()):
+            return None
+        documents = {kind: self._docs[kind].get(v) for kind, v in versions.items()}
+        return ReadyStep(stamp, ticks, observed, self._poses.get(stamp) if observed else None, versions,
+                         documents, previous)
+
+    def ready(self) -> Iterator[ReadyStep]:
+        """Yield every step whose inputs are complete, in stamp order.
+
+        Call :meth:`finish` on each before taking the next (a RuntimeError otherwise).
+        """
+        while (step := self.pending()) is not None:
+            yield step
+            if not self.is_processed(step.stamp):
+                raise RuntimeError(f"StepJoiner: step {step.stamp} was not finished")
+
+    def finish(self, step: ReadyStep, outputs: list) -> None:
+        """Mark ``step`` processed: cache ``outputs`` for repeats, move on to the next stamp, prune."""
+        if step.stamp != self.next_stamp:
+            raise RuntimeError(f"StepJoiner: finishing step {step.stamp}, expected {self.next_stamp}")
+        self._repeats.put(step.stamp, outputs)
+        self.next_stamp = step.stamp + self.period_ns
+        for buf in (*self._ticks.values(), self._poses):
+            buf.prune_before(self.next_stamp)
+        # step k+1 reads the input stamped t_k; the one of t_{k-1} stays as its fallback
+        self._previous.prune_before(step.stamp - self.period_ns)
+
+    def repeated(self, stamp_ns: int) -> list:
+        """The outputs cached for an already processed step (empty when too old or not processed)."""
+        return list(self._repeats.get(stamp_ns) or [])
+
+    def buffered(self) -> dict[str, list[int]]:
+        """Stamps currently buffered per input (tick streams, ``pose``, ``previous``): for tests and logs."""
+        out = {name: buf.stamps() for name, buf in self._ticks.items()}
+        out["pose"] = self._poses.stamps()
+        out["previous"] = self._previous.stamps()
+        return out

@@ -1,0 +1,77 @@
+"""Lockstep ticks on std_msgs/String (schema ``blind_planner/tick``; docs/ARCHITECTURE.md, "Time protocol").
+
+Each node that takes part in a step publishes one tick per step, naming itself and the step's
+``stamp_ns``: the observation gate ``{observed, dropped}``, identification ``{observed,
+abstraction_version, excitation_u, tile}``, the planner ``{policy_version}``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+from std_msgs.msg import String
+
+from ._checks import is_int, is_number, short_repr
+from .errors import MessageError
+from .json_msgs import decode_json, encode_json
+
+TICK_SCHEMA = "blind_planner/tick"
+
+
+class GateTick(NamedTuple):
+    stamp_ns: int
+    observed: bool
+    dropped: bool
+
+
+def encode_gate_tick(node: str, stamp_ns: int, observed: bool, dropped: bool) -> String:
+    return encode_json(TICK_SCHEMA, {"node": node, "stamp_ns": int(stamp_ns), "observed": bool(observed),
+                                     "dropped": bool(dropped)})
+
+
+def encode_identification_tick(node: str, stamp_ns: int, observed: bool, abstraction_version: int,
+                               excitation_u, tile: int | None) -> String:
+    """``excitation_u``: the input ``(m,)`` the controller must play to identify the tile, or None."""
+    return encode_json(TICK_SCHEMA, {
+        "node": node, "stamp_ns": int(stamp_ns), "observed": bool(observed),
+        "abstraction_version": int(abstraction_version),
+        "excitation_u": None if excitation_u is None else [float(v) for v in excitation_u],
+        "tile": None if tile is None else int(tile)})
+
+
+def encode_planner_tick(node: str, stamp_ns: int, policy_version: int) -> String:
+    return encode_json(TICK_SCHEMA, {"node": node, "stamp_ns": int(stamp_ns), "policy_version": int(policy_version)})
+
+
+def _field_ok(key: str, value, m: int | None) -> bool:
+    if key in ("observed", "dropped"):
+        return isinstance(value, bool)
+    if key.endswith("_version"):
+        return is_int(value) and value >= 0
+    if key == "tile":
+        return value is None or (is_int(value) and value >= 0)
+    if key == "excitation_u":
+        return value is None or (isinstance(value, list) and (m is None or len(value) == m)
+                                 and all(is_number(v) for v in value))
+    return True
+
+
+def decode_tick(msg: String, topic: str, required: tuple[str, ...] = (), m: int | None = None) -> dict:
+    """Tick -> its payload dict; MessageError unless ``stamp_ns`` is an integer >= 0 and every
+    ``required`` key is present with the right type (``observed``/``dropped`` a bool, ``*_version``
+    an integer >= 0, ``tile`` null or an integer >= 0, ``excitation_u`` null or ``m`` numbers)."""
+    d = decode_json(msg, TICK_SCHEMA, topic)
+    stamp = d.get("stamp_ns")
+    bad = [k for k in required if k not in d or not _field_ok(k, d[k], m)]
+    if not is_int(stamp) or stamp < 0 or bad:
+        raise MessageError(f"tick with an invalid stamp_ns or fields {bad}: {short_repr(d)}", topic)
+    return d
+
+
+def decode_gate_tick(msg: String, topic: str) -> GateTick:
+    """Gate tick -> :class:`GateTick` (``dropped`` defaults to False); MessageError when malformed."""
+    d = decode_tick(msg, topic, ("observed",))
+    dropped = d.get("dropped", False)
+    if not isinstance(dropped, bool):
+        raise MessageError(f"dropped must be true or false, got {short_repr(dropped)}", topic)
+    return GateTick(d["stamp_ns"], d["observed"], dropped)

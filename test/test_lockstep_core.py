@@ -1,0 +1,197 @@
+"""The step nodes' lockstep joining rule without ROS (docs/ARCHITECTURE.md §3): StepJoiner."""
+
+import subprocess
+import sys
+
+import pytest
+
+from blind_planner.cores.lockstep import RepeatCache, StampBuffer, StepJoiner
+
+P = 50_000_000  # period, ns
+
+
+def tick(stamp: int, observed: bool = True, **fields) -> dict:
+    return {"stamp_ns": stamp, "observed": observed, **fields}
+
+
+def run(joiner: StepJoiner, outputs=lambda step: [f"out{step.stamp}"]) -> list:
+    """Process every ready step, as a node's _advance does; returns the steps."""
+    steps = []
+    for step in joiner.ready():
+        steps.append(step)
+        joiner.finish(step, outputs(step))
+    return steps
+
+
+def planner_joiner(**kw) -> StepJoiner:
+    return StepJoiner(P, ("identification",), documents={"abstraction": ("identification", "abstraction_version")},
+                      **kw)
+
+
+def controller_joiner() -> StepJoiner:
+    return StepJoiner(P, ("identification", "planner"), observed_from="identification",
+                      documents={"abstraction": ("identification", "abstraction_version"),
+                                 "policy": ("planner", "policy_version")})
+
+
+def test_out_of_order_arrival_is_processed_in_stamp_order():
+    j = StepJoiner(P, ("gate",))
+    assert j.add_pose(P, "x1") and j.add_tick("gate", P, tick(P))   # step 1 before step 0
+    assert run(j) == []                                             # step 0 is not in: nothing yet
+    assert j.add_tick("gate", 0, tick(0))
+    assert run(j) == []                                             # tick 0 observed, pose 0 still in flight
+    assert j.add_pose(0, "x0")
+    steps = run(j)
+    assert [(s.stamp, s.pose) for s in steps] == [(0, "x0"), (P, "x1")]
+    assert j.next_stamp == 2 * P
+
+
+def test_pose_missing_for_an_observed_tick_blocks_until_it_arrives():
+    j = planner_joiner()
+    j.add_tick("identification", 0, tick(0, abstraction_version=0))
+    j.add_tick("identification", P, tick(P, False, abstraction_version=0))
+    assert run(j) == [] and j.next_stamp == 0
+    j.add_pose(0, "x0")
+    assert [s.stamp for s in run(j)] == [0, P]
+
+
+def test_blind_tick_proceeds_without_pose_and_ignores_a_stray_one():
+    j = StepJoiner(P, ("gate",))
+    j.add_tick("gate", 0, tick(0, observed=False))
+    (step,) = run(j)
+    assert step.stamp == 0 and step.observed is False and step.pose is None
+    j.add_pose(P, "x1")                           # a pose for a step whose tick says blind is not used
+    j.add_tick("gate", P, tick(P, observed=False))
+    (step,) = run(j)
+    assert step.observed is False and step.pose is None
+
+
+def test_unknown_version_blocks_until_the_document_arrives():
+    j = controller_joiner()
+    j.add_tick("identification", 0, tick(0, False, abstraction_version=0, excitation_u=None))
+    j.add_tick("planner", 0, {"stamp_ns": 0, "policy_version": 0})
+    (step,) = run(j)                                                  # version 0: nothing to wait for
+    assert step.documents == {"abstraction": None, "policy": None}
+    j.add_tick("identification", P, tick(P, False, abstraction_version=1, excitation_u=None))
+    assert run(j) == []                                               # the planner tick is missing too
+    j.add_tick("planner", P, {"stamp_ns": P, "policy_version": 2})
+    assert run(j) == []                                               # neither version known
+    j.add_document("abstraction", 1, "A1")
+    assert run(j) == []                                               # policy 2 still unknown
+    j.add_document("policy", 1, "P1")
+    assert run(j) == []                                               # a different version does not do
+    j.add_document("policy", 2, "P2")
+    (step,) = run(j)
+    assert step.versions == {"abstraction": 1, "policy": 2}
+    assert step.documents == {"abstraction": "A1", "policy": "P2"}
+    assert step.ticks["identification"]["abstraction_version"] == 1 and step.ticks["planner"]["policy_version"] == 2
+
+
+def test_repeated_stamp_is_answered_from_the_cache():
+    j = planner_joiner()
+    j.add_tick("identification", 0, tick(0, False, abstraction_version=0))
+    run(j, lambda step: ["tick0"])
+    assert j.is_processed(0) and not j.is_processed(P)
+    assert j.add_tick("identification", 0, tick(0, True, abstraction_version=5)) is False   # a resend
+    assert j.repeated(0) == ["tick0"]
+    assert j.repeated(P) == []                      # not processed: nothing cached
+    assert run(j) == []                             # the repeat was not buffered as a new step
+    assert j.buffered()["identification"] == []
+
+
+def test_repeat_cache_forgets_old_steps():
+    j = StepJoiner(P, ("gate",), repeat_size=3)
+    for k in range(5):
+        j.add_tick("gate", k * P, tick(k * P, observed=False))
+    run(j)
+    assert [j.repeated(k * P) for k in range(5)] == [[], [], ["out100000000"], ["out150000000"], ["out200000000"]]
+    cache = RepeatCache(2)
+    for k in range(3):
+        cache.put(k, [k])
+    assert cache.get(0) is None and cache.get(2) == [2]
+
+
+def test_pruning_forgets_processed_stamps_and_late_inputs():
+    j = StepJoiner(P, ("gate",), previous_input=True)
+    for k in range(3):
+        j.add_input(k * P, f"u{k}")
+    j.add_tick("gate", 0, tick(0, observed=False))
+    j.add_tick("gate", P, tick(P, observed=False))
+    j.add_tick("gate", 3 * P, tick(3 * P, observed=False))
+    j.add_pose(3 * P, "x3")
+    assert [s.stamp for s in run(j)] == [0, P]
+    buf = j.buffered()
+    assert buf["gate"] == [3 * P] and buf["pose"] == [3 * P]
+    assert buf["previous"] == [0, P, 2 * P]         # step 2 reads u1; u0 kept as the fallback before it
+    assert j.add_pose(0, "late") is False and j.add_tick("gate", P, tick(P)) is False
+    assert j.buffered()["pose"] == [3 * P]
+    j.add_tick("gate", 2 * P, tick(2 * P, observed=False))
+    assert [(s.stamp, s.previous) for s in run(j)] == [(2 * P, "u1"), (3 * P, "u2")]
+    assert j.buffered() == {"gate": [], "pose": [], "previous": [2 * P]}   # step 4 falls back on u2 at most
+
+
+def test_previous_input_is_waited_for_in_lockstep_and_falls_back_otherwise():
+    lock = StepJoiner(P, ("gate",), previous_input=True, wait_for_previous=True)
+    free = StepJoiner(P, ("gate",), previous_input=True, wait_for_previous=False)
+    for j in (lock, free):
+        j.add_tick("gate", 0, tick(0, observed=False))
+        j.add_tick("gate", P, tick(P, observed=False))
+        j.add_tick("gate", 2 * P, tick(2 * P, observed=False))
+    steps = run(lock)
+    assert [(s.stamp, s.previous) for s in steps] == [(0, None)]       # step 1 waits for cmd_vel 0
+    lock.add_input(0, "u0")
+    assert [(s.stamp, s.previous) for s in run(lock)] == [(P, "u0")]   # step 2 waits for cmd_vel 1
+    free.add_input(0, "u0")
+    assert [(s.stamp, s.previous) for s in run(free)] == [(0, None), (P, "u0"), (2 * P, "u0")]  # the latest
+
+
+def test_first_value_for_a_stamp_wins():
+    j = StepJoiner(P, ("gate",))
+    j.add_tick("gate", 0, tick(0, observed=True))
+    j.add_tick("gate", 0, tick(0, observed=False))
+    j.add_pose(0, "first")
+    j.add_pose(0, "second")
+    (step,) = run(j)
+    assert step.observed is True and step.pose == "first"
+    b = StampBuffer()
+    assert b.put(5, "a") and not b.put(5, "b") and b.get(5) == "a"
+    assert b.latest_at_or_before(4) is None and b.latest_at_or_before(9) == "a"
+
+
+def test_old_document_versions_are_forgotten():
+    j = planner_joiner()
+    for v in (1, 2, 3, 4):
+        j.add_document("abstraction", v, f"A{v}")
+    assert [j.document("abstraction", v) for v in (1, 2, 3, 4)] == [None, "A2", "A3", "A4"]
+
+
+def test_a_step_must_be_finished_before_the_next_and_in_order():
+    j = StepJoiner(P, ("gate",))
+    j.add_tick("gate", 0, tick(0, observed=False))
+    j.add_tick("gate", P, tick(P, observed=False))
+    it = j.ready()
+    step = next(it)
+    with pytest.raises(RuntimeError, match="not finished"):
+        next(it)
+    j2 = StepJoiner(P, ("gate",))
+    j2.add_tick("gate", 0, tick(0, observed=False))
+    j2.finish(j2.pending(), [])
+    with pytest.raises(RuntimeError, match="expected"):
+        j2.finish(step, [])            # step 0 again
+
+
+def test_configuration_is_checked():
+    with pytest.raises(ValueError, match="period_ns"):
+        StepJoiner(0, ("gate",))
+    with pytest.raises(ValueError, match="tick stream"):
+        StepJoiner(P, ())
+    with pytest.raises(ValueError, match="'planner'"):
+        StepJoiner(P, ("identification",), documents={"policy": ("planner", "policy_version")})
+
+
+def test_the_protocol_modules_do_not_load_rclpy():
+    code = ("import sys, blind_planner.cores.lockstep, blind_planner.cores.sim_stepper; "
+            "bad = [m for m in sys.modules if m.split('.')[0] in ('rclpy', 'std_msgs', 'geometry_msgs')]; "
+            "sys.exit(f'loaded {bad}' if bad else 0)")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
