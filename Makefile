@@ -1,5 +1,5 @@
 # blind_planner: two commands on a fresh machine.
-#   make demo   set up .venv and run the paper's case study (lambda 1 vs 300)
+#   make demo   set up .venv, run the paper's case study (lambda 1 vs 300) and draw its Fig. 1
 #   make test   set up .venv and run lint + the whole test suite (what CI runs)
 
 PYTHON ?= python3.11
@@ -10,7 +10,7 @@ PKG_SOURCES := $(shell find blind_planner msg_adapters -name '*.py' 2>/dev/null)
 DEMO_OUT ?= runs/case_study
 PYTEST_ARGS ?=
 
-.PHONY: venv demo test lint clean
+.PHONY: venv demo test lint clean reliability bench
 
 venv: $(VENV)/.package-stamp
 
@@ -37,12 +37,24 @@ $(VENV)/.package-stamp: $(VENV)/.deps-stamp $(PKG_SOURCES)
 
 demo: venv
 	$(VENV)/bin/blind-planner compare --scenario config/case_study.yaml --lambdas 1 300 --out $(DEMO_OUT)
+	$(VENV)/bin/blind-planner plot $(DEMO_OUT) --out $(DEMO_OUT)/figure.png
 
 lint: venv
 	$(VENV)/bin/ruff check .
 
 test: venv lint
 	$(PY) -m pytest -q $(PYTEST_ARGS)
+
+# Every fault and bad input tried, with case counts, outcomes and the loss / shutdown figures over
+# seeds -> docs/RELIABILITY.md (slow: the end-to-end tests 20 times in a row alone take about an hour on 2 cores; not part of make test).
+reliability: venv
+	$(PY) -m blind_planner.tools.reliability_report --out docs/RELIABILITY.md
+
+# Our code against its baseline, in one process on the same inputs -> bench/results.json and the tables of
+# docs/PERFORMANCE.md (a few minutes; BENCH_ARGS e.g. --quick or --only blind_facet_nominal).
+BENCH_ARGS ?=
+bench: venv
+	$(PY) -m blind_planner.tools.bench $(BENCH_ARGS)
 
 clean:
 	rm -rf build $(VENV) .pytest_cache .ruff_cache

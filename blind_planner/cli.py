@@ -46,6 +46,7 @@ def _add_run_args(p: argparse.ArgumentParser) -> None:
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``blind-planner`` (all subcommands)."""
     from blind_planner.run import topics_cli
+    from blind_planner.views import plot_cli
 
     parser = argparse.ArgumentParser(
         prog="blind-planner",
@@ -64,7 +65,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lambdas", type=float, nargs="+", required=True, metavar="L", help="risk.lambda values")
     _add_run_args(p)
 
+    p = sub.add_parser("sweep", help="a grid of runs (lambdas x seeds x --vary values) in parallel, sweep.csv, a plot")
+    _add_scenario_args(p)
+    p.add_argument("--lambdas", type=float, nargs="+", required=True, metavar="L", help="risk.lambda values")
+    p.add_argument("--seeds", type=int, default=1, metavar="N",
+                   help="seeds per point (default 1): seed s sets risk.seed, sim.seed and gate.seed to s")
+    p.add_argument("--first-seed", type=int, default=0, metavar="S", help="first seed (default 0): seeds S..S+N-1")
+    p.add_argument("--vary", action="append", default=[], metavar="KEY.PATH=V1,V2,...",
+                   help="also sweep this scenario key over these values (YAML each); repeatable (a product)")
+    p.add_argument("--jobs", type=int, default=None, metavar="N",
+                   help="local worker processes (default and at most: one per core); ignored with --scheduler")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run on a Dask distributed cluster, e.g. tcp://host:8786 (instead of local processes)")
+    _add_run_args(p)
+
     topics_cli.add_parser(sub)
+    plot_cli.add_parser(sub)
+    from blind_planner.run import bag_repair, replay  # neither imports rclpy here
+    replay.add_parser(sub)
+    bag_repair.add_parser(sub)
     return parser
 
 
@@ -74,6 +93,19 @@ def _load(args: argparse.Namespace, extra: Sequence[str] = ()) -> Scenario:
     Raises ConfigError; :func:`main` turns it into exit status 2.
     """
     return Scenario.load(args.scenario, list(args.overrides) + list(extra))
+
+
+def out_dir(path: str | Path, key: str = "--out") -> Path:
+    """The run or comparison folder ``path``, created; ConfigError (exit 2) naming ``key`` when it
+    names an existing file or cannot be created."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ConfigError(key, f"{path} exists and is not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(key, f"cannot create the folder {path}: {exc.strerror}") from None
+    return path
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
@@ -100,7 +132,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from blind_planner.run.orchestrator import summary_line
 
     scenario = _load(args)
-    outcome = _run_one(scenario, Path(args.out), args)
+    outcome = _run_one(scenario, out_dir(args.out), args)
     print(summary_line(outcome.metrics))
     print(f"run folder: {args.out}")
     return EXIT_OK if outcome.success else EXIT_FAILED
@@ -146,20 +178,24 @@ def compare_table(entries: Sequence[dict]) -> str:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
+    from blind_planner.run.progress import RunsProgress
     from blind_planner.run.results import RunResult
+    from blind_planner.views.report import try_compare_report
 
-    out = Path(args.out)
     # every scenario is validated before the first run starts
     scenarios = [(lam, _load(args, [f"risk.lambda={yaml_float(lam)}"])) for lam in args.lambdas]
-    out.mkdir(parents=True, exist_ok=True)
+    out = out_dir(args.out)
     entries: list[dict] = []
     all_ok = True
+    progress = RunsProgress(len(scenarios), enabled=not args.no_progress)   # runs done and ETA, on a terminal
     for lam, scenario in scenarios:
         run_dir = out / f"lambda_{lambda_label(lam)}"
         print(f"== lambda = {lambda_label(lam)} -> {run_dir}", flush=True)
         outcome = _run_one(scenario, run_dir, args)
         entries.append(compare_entry(lam, run_dir, outcome.metrics))
         write_json_atomic(out / "compare.json", entries)
+        try_compare_report(out)   # out/report.md: a summary of the runs so far
+        progress.done(len(entries))
         all_ok = all_ok and outcome.success
         if outcome.result is RunResult.INTERRUPTED:
             print("interrupted: the remaining runs are skipped", file=sys.stderr)
@@ -170,6 +206,43 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return EXIT_OK if all_ok and len(entries) == len(scenarios) else EXIT_FAILED
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    """``blind-planner sweep``: see blind_planner/run/sweep.py; exit 0 when every run has a final result
+    (successful or not), 1 when a run errored, was interrupted or is missing, 2 for bad input."""
+    import os
+
+    from blind_planner.run import sweep
+    from blind_planner.run.progress import RunsProgress
+    from blind_planner.views.sweep_plot import write_sweep_plot
+
+    if args.jobs is not None and args.jobs < 1:
+        raise ConfigError("--jobs", f"must be at least 1, got {args.jobs}")
+    plan = sweep.plan_sweep(args.scenario, args.lambdas, args.seeds, args.out, first_seed=args.first_seed,
+                            overrides=args.overrides, vary_texts=args.vary)
+    options = sweep.RunOptions(in_process=args.in_process, record=args.record, wall_limit_s=args.wall_limit or None,
+                               startup_timeout_s=args.startup_timeout, launcher=args.launcher)
+    progress = RunsProgress(len(sweep.pending_runs(plan)[0]), enabled=not args.no_progress)  # on a terminal
+    outcome = sweep.run_sweep(plan, options, jobs=args.jobs or os.cpu_count() or 1, scheduler=args.scheduler,
+                              on_done=lambda spec, info: progress.done(progress.count + 1))
+    name = plan.expected[plan.specs[0].rel_dir].get("name", Path(args.scenario).stem)
+    ok = outcome.complete
+    try:
+        plot = write_sweep_plot(outcome.rows, plan.out / sweep.SWEEP_PLOT, plan.vary_keys, title=f"sweep: {name}")
+        print(f"plot: {plot}")
+    except Exception as exc:   # noqa: BLE001 - the sweep's data is written; say what went wrong
+        print(f"could not draw {plan.out / sweep.SWEEP_PLOT}: {type(exc).__name__}: {exc}", file=sys.stderr)
+        ok = False
+    try:
+        from blind_planner.views.report import summary_report
+        summary_report(plan.out, [plan.run_dir(s) for s in plan.specs], f"Sweep: {name}")
+    except Exception as exc:   # noqa: BLE001
+        print(f"warning: could not write {plan.out / 'report.md'}: {type(exc).__name__}: {exc}", file=sys.stderr)
+    print(sweep.summary_table(outcome.rows, plan.vary_keys))
+    print(f"sweep: {plan.out / sweep.SWEEP_CSV} ({len(outcome.rows)} runs, {outcome.skipped} resumed), "
+          f"{plan.out / sweep.SWEEP_JSON}")
+    return EXIT_OK if ok else EXIT_FAILED
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``blind-planner``; returns the exit status."""
     parser = build_parser()
@@ -177,7 +250,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # argparse: 2 on a usage error, 0 for --help
         return int(exc.code) if isinstance(exc.code, int) else EXIT_USAGE
-    commands = {"validate": cmd_validate, "run": cmd_run, "compare": cmd_compare, "topics": _cmd_topics}
+    commands = {"validate": cmd_validate, "run": cmd_run, "compare": cmd_compare, "topics": _cmd_topics,
+                "plot": _cmd_plot, "sweep": cmd_sweep}
+    commands.update(replay=_cmd_replay, repair=_cmd_repair)
     try:
         return commands[args.command](args)
     except ConfigError as exc:   # a bad scenario or override, in any subcommand: the one place for status 2
@@ -188,10 +263,28 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_FAILED
 
 
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from blind_planner.run import replay
+
+    return replay.run(args)
+
+
+def _cmd_repair(args: argparse.Namespace) -> int:
+    from blind_planner.run import bag_repair
+
+    return bag_repair.run(args)
+
+
 def _cmd_topics(args: argparse.Namespace) -> int:
     from blind_planner.run import topics_cli
 
     return topics_cli.run(args)
+
+
+def _cmd_plot(args: argparse.Namespace) -> int:
+    from blind_planner.views import plot_cli
+
+    return plot_cli.run(args)
 
 
 if __name__ == "__main__":

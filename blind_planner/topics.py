@@ -15,6 +15,7 @@ PLAN = "plan"
 ABSTRACTION = "blind_planner/abstraction"
 POLICY = "blind_planner/policy"
 MARKERS = "blind_planner/markers"
+VEHICLE_MARKER = "blind_planner/vehicle_marker"   # the run monitor's (visualization_msgs/Marker)
 STATUS = "blind_planner/status"
 GATE_TICK = "blind_planner/gate_tick"
 IDENTIFICATION_TICK = "blind_planner/identification_tick"

@@ -2,7 +2,9 @@
 
 Namespaces: ``tiles`` (one flat cube per tile: observed grey, blind dark, identified green,
 target gold), ``policy`` (an arrow per tile toward its policy facet: blue observed, red blind),
-``route`` (a line strip through the nominal route's facet midpoints).
+``route`` (a line strip through the nominal route's facet midpoints). :func:`vehicle_marker` is the
+vehicle (the run monitor's ``blind_planner/vehicle_marker``): a sphere at the true position, green
+when the gate can see it, red inside a blind region.
 """
 
 from __future__ import annotations
@@ -17,8 +19,10 @@ from .stamps import ns_to_stamp
 _COLORS = {
     "observed": (0.7, 0.7, 0.7, 0.25), "identified": (0.2, 0.8, 0.2, 0.35), "blind": (0.1, 0.1, 0.1, 0.6),
     "target": (1.0, 0.8, 0.0, 0.6), "arrow_obs": (0.1, 0.3, 1.0, 0.9), "arrow_blind": (1.0, 0.1, 0.1, 0.9),
-    "route": (1.0, 0.0, 0.0, 1.0),
+    "route": (1.0, 0.0, 0.0, 1.0), "vehicle_seen": (0.1, 0.8, 0.1, 1.0), "vehicle_blind": (0.9, 0.1, 0.1, 1.0),
 }
+#: Diameter of the vehicle sphere (m).
+VEHICLE_SIZE_M = 0.3
 
 
 def _color(name: str) -> ColorRGBA:
@@ -61,3 +65,15 @@ def abstraction_markers(abstraction, policy=None, stamp_ns: int = 0, frame_id: s
             a.color = _color("arrow_blind" if info.blind else "arrow_obs")
             arr.markers.append(a)
     return arr
+
+
+def vehicle_marker(x, stamp_ns: int, blind: bool, altitude: float = 0.0, frame_id: str = "map") -> Marker:
+    """The vehicle at true position ``x`` (ns ``vehicle``, id 0: a viewer moves it in place)."""
+    m = Marker()
+    m.header.frame_id, m.header.stamp = frame_id, ns_to_stamp(stamp_ns)
+    m.ns, m.id, m.type, m.action = "vehicle", 0, Marker.SPHERE, Marker.ADD
+    m.pose.position = _point(x, altitude)
+    m.pose.orientation.w = 1.0
+    m.scale.x = m.scale.y = m.scale.z = VEHICLE_SIZE_M
+    m.color = _color("vehicle_blind" if blind else "vehicle_seen")
+    return m

@@ -74,7 +74,7 @@ def _scenario_commands() -> dict[str, list[str]]:
 
 
 def test_every_scenario_command_is_covered():
-    assert set(_scenario_commands()) == {"validate", "run", "compare"}
+    assert set(_scenario_commands()) == {"validate", "run", "compare", "sweep"}
 
 
 @pytest.mark.parametrize("command", sorted(_scenario_commands()))
@@ -192,3 +192,13 @@ def test_progress_line_only_on_a_terminal():
     assert not disabled.update("x")
     quiet.close()
     assert pipe.getvalue() == ""
+
+
+@pytest.mark.parametrize("command", [["run", "--in-process"], ["compare", "--lambdas", "1", "--in-process"]])
+def test_out_naming_an_existing_file_exits_2_naming_it(command, case_study_path, tmp_path, capsys):
+    existing = tmp_path / "a_file"
+    existing.write_text("keep me")
+    code = cli.main([command[0], "--scenario", str(case_study_path), "--out", str(existing), *command[1:]])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "--out" in err and "is not a folder" in err and existing.read_text() == "keep me"

@@ -98,7 +98,8 @@ def test_sight_regained_in_a_split_expected_tile_is_intended(oracle_world):
 
 def test_watchdog_fires_when_blind_too_long(oracle_world):
     s, a, p = oracle_world
-    core = ControllerCore(Scenario.from_dict(s.data, ["control.blind_watchdog_s=0.2"]))
+    # limit 0: every missing pose is blindness (the default 3 would bridge the first three as dropouts)
+    core = ControllerCore(Scenario.from_dict(s.data, ["control.blind_watchdog_s=0.2", "control.max_dropout_steps=0"]))
     core.step(0, np.array(s.start), a, p, None)
     events = []
     for k in range(1, 8):

@@ -22,7 +22,10 @@ def test_report_counts_each_run(monkeypatch, capsys):
     assert dropout_report.main(["--seeds", "4", "5", "--limits", "2", "--drop-probability", "0.1"]) == 0
     assert seen == [(4, 2, 0.1), (5, 2, 0.1)]
     lines = capsys.readouterr().out.splitlines()
-    assert lines[0].split() == ["seed", "limit", "result", "traversal_s", "missing", "sight_lost", "dropouts",
-                                "recover"]
-    assert lines[1].split() == ["4", "2", "succeeded", "1.25", "7", "2", "2", "2"]
-    assert len(lines) == 3
+    assert lines[0].split() == ["p_drop", "seed", "limit", "result", "traversal_s", "missing", "sight_lost",
+                                "dropouts", "recover"]
+    assert lines[1].split() == ["0.1", "4", "2", "succeeded", "1.25", "7", "2", "2", "2"]
+    assert lines[2].split() == ["0.1", "5", "2", "succeeded", "1.25", "7", "2", "2", "2"]
+    # the summary per (drop probability, limit): both runs succeeded, traversal median [min, max]
+    assert lines[5].split() == ["0.1", "2", "2/2", "1.25", "[1.25,", "1.25]", "-"]
+    assert len(lines) == 6

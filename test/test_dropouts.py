@@ -37,14 +37,14 @@ def _names(events) -> list[str]:
 
 
 # -- configuration ---------------------------------------------------------------------------------
-def test_default_is_zero_and_reaches_the_nodes(tmp_path):
+def test_default_is_three_and_reaches_the_nodes(tmp_path):
     s = Scenario.load("config/ci_small.yaml")
-    assert s["control.max_dropout_steps"] == 0
+    assert s["control.max_dropout_steps"] == 3   # chosen from the loss figures (docs/RELIABILITY.md)
     # Identification and controller build their cores from the resolved scenario file.
-    params = node_parameter_files(_with(s, "control.max_dropout_steps=3"), tmp_path)
+    params = node_parameter_files(_with(s, "control.max_dropout_steps=5"), tmp_path)
     for node in ("identification", "controller"):
         p = yaml.safe_load(params[node].read_text())["/**"]["ros__parameters"]
-        assert Scenario.load(p["scenario_file"])["control.max_dropout_steps"] == 3
+        assert Scenario.load(p["scenario_file"])["control.max_dropout_steps"] == 5
 
 
 # -- the tracker -----------------------------------------------------------------------------------
@@ -70,7 +70,7 @@ def test_tracker_rules(oracle_world):
 # -- controller ------------------------------------------------------------------------------------
 def test_limit_zero_a_single_drop_is_sight_loss(oracle_world):
     s, a, p = oracle_world
-    core = ControllerCore(s)                       # ci_small has no key: the default 0
+    core = ControllerCore(_with(s, "control.max_dropout_steps=0"))   # the paper's behaviour
     assert core.step(0, np.asarray(s.start), a, p, None).mode is Mode.REACH
     out = core.step(DT_NS, None, a, p, None)
     assert "sight_lost" in _names(out.events) and "dropout" not in _names(out.events)
@@ -183,7 +183,7 @@ NO_BLIND = "blind_regions=[]"     # identification only: no blind-tile solves, f
 
 
 def test_identification_limit_zero_a_drop_ends_the_identifier():
-    s = Scenario.load("config/ci_small.yaml", [NO_BLIND])
+    s = Scenario.load("config/ci_small.yaml", [NO_BLIND, "control.max_dropout_steps=0"])
     _, log = _identify(s, {3}, 5)
     assert log[2]["identifier"] is not None
     assert log[3]["identifier"] is None and log[3]["io"].tile is None

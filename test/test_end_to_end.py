@@ -2,8 +2,8 @@
 
 Asserts success, that the gate really blinded the controller (no `pose` message inside the blind
 box, while the true trajectory went through it), that the route matches lambda = 1 (through the
-blind region), that the ROS run reproduces the in-process closed loop exactly (trajectory.csv byte
-for byte, step metrics and events equal), and that two
+blind region), that the ROS run reproduces the in-process closed loop exactly (trajectory.csv and
+views.jsonl byte for byte, step metrics and events equal), and that two
 lockstep runs give byte-identical trajectory.csv files.
 """
 
@@ -81,6 +81,9 @@ def test_ros_run_matches_the_in_process_loop(runs, tmp_path):
     outcome = run_to_folder(Scenario.load(SCENARIO), tmp_path / "in_process")
     reference = outcome.metrics
     assert (base / "a" / "trajectory.csv").read_bytes() == (tmp_path / "in_process" / "trajectory.csv").read_bytes()
+    # the planner's views (every abstraction and policy version) reach both records identically
+    assert (base / "a" / "views.jsonl").read_bytes() == (tmp_path / "in_process" / "views.jsonl").read_bytes()
+    assert "bag: [bag/](bag/)" in (base / "a" / "report.md").read_text()
     ros = json.loads((base / "a" / "metrics.json").read_text())
     assert {k: ros[k] for k in STEP_METRICS} == {k: reference[k] for k in STEP_METRICS}
     assert reference["mode_of_run"] == "in_process" and reference["identified_tiles"] >= 2
@@ -158,3 +161,56 @@ def test_dropouts_under_ros_equal_the_in_process_loop(tmp_path):
     assert ros["dropouts"] >= 1 and ros["dropouts"] == local.metrics["dropouts"]
     names = [e["event"] for e in read_events(tmp_path / "ros" / "events.jsonl")]
     assert names.count("dropout") == ros["dropouts"] == names.count("dropout_recovered")
+
+
+def test_a_second_pose_publisher_cannot_replace_the_gates_poses(tmp_path):
+    """Issue 13 item 7: an impostor on `pose` sends plausible poses stamped for current and future
+    steps during the whole run. The step nodes take pose k from the gate's tick, so the run equals
+    the in-process loop byte for byte, and the conflicts are counted and reported."""
+    import os
+    import time
+
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.signals import SignalHandlerOptions
+
+    from blind_planner.nodes.common import STEP_QOS
+    from msg_adapters import state_to_pose
+
+    out = tmp_path / "ros"
+    cmd = [sys.executable, "-m", "blind_planner.cli", "run", "--scenario", SCENARIO, "--out", str(out),
+           "--no-progress", "--launcher", "module", "--wall-limit", "600"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    ctx = None
+    try:
+        deadline = time.monotonic() + 120
+        while not (out / "run.json").exists() and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.1)
+        domain = json.loads((out / "run.json").read_text())["domain_id"]
+        ctx = Context()
+        rclpy.init(context=ctx, domain_id=domain, signal_handler_options=SignalHandlerOptions.NO)
+        node = rclpy.create_node("impostor", context=ctx)
+        pub = node.create_publisher(type(state_to_pose([0.0, 0.0], 0)), "pose", STEP_QOS)
+        period = Scenario.load(SCENARIO).period_ns
+        k = 0
+        while proc.poll() is None:
+            for j in range(k, k + 40):     # a burst of poses for the next 40 steps, 0.3 m off
+                pub.publish(state_to_pose([0.8, 2.7 - 0.05 * (j % 40)], j * period))
+            k = (k + 10) % 400
+            time.sleep(0.05)
+        node.destroy_node()
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+        output = proc.communicate(timeout=120)[0]
+        if ctx is not None:
+            rclpy.try_shutdown(context=ctx)
+    assert proc.returncode == 0, output[-3000:]
+    local = run_to_folder(Scenario.load(SCENARIO), tmp_path / "in_process")
+    assert (out / "trajectory.csv").read_bytes() == (tmp_path / "in_process" / "trajectory.csv").read_bytes()
+    ros = json.loads((out / "metrics.json").read_text())
+    assert ros["success"] and local.metrics["success"]
+    assert ros["pose_conflicts"] > 0
+    assert "pose_conflict" in [e["event"] for e in read_events(out / "events.jsonl")]
+    assert os.path.exists(out / "logs" / "controller.log")
+    assert "pose conflict" in (out / "logs" / "controller.log").read_text()

@@ -139,3 +139,25 @@ def test_fuzzed_expressions_only_ever_raise_config_error(text):
         return
     assert isinstance(expr, sympy.Expr)
     assert not expr.has(sympy.zoo, sympy.nan, sympy.oo, sympy.I)
+
+
+def test_no_string_ever_reaches_sympys_parsers(monkeypatch):
+    """The old parser handed the text to sympy's parse_expr (whose eval reached code through methods
+    such as subs); the walker builds the tree itself, so those entry points are never called."""
+    import importlib
+
+    core_sympify = importlib.import_module("sympy.core.sympify")
+    sympy_parser = importlib.import_module("sympy.parsing.sympy_parser")
+
+    def forbidden(*args, **kwargs):
+        if any(isinstance(a, str) for a in args):
+            raise AssertionError(f"a string reached sympy's parser: {args!r}")
+        return original(*args, **kwargs)
+
+    original = core_sympify.sympify
+    monkeypatch.setattr(sympy_parser, "parse_expr", forbidden)
+    monkeypatch.setattr(core_sympify, "sympify", forbidden)
+    monkeypatch.setattr(sympy, "sympify", forbidden)
+    monkeypatch.setattr(sympy, "S", forbidden)
+    expr = parse_expression("-0.5*sin(0.1*x1 - 0.2*x2) - 4.5 + sqrt(abs(x2)) / 3 + x1**2", 2, "dynamics.f[0]")
+    assert expr.free_symbols == {sympy.Symbol("x1", real=True), sympy.Symbol("x2", real=True)}

@@ -195,3 +195,31 @@ def test_the_protocol_modules_do_not_load_rclpy():
             "sys.exit(f'loaded {bad}' if bad else 0)")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
+
+
+def test_with_pose_in_tick_only_the_gates_pose_is_used_and_conflicts_are_counted():
+    """Issue 13 item 7: a second publisher on `pose` with plausible stamps cannot replace the gate's
+    poses; every differing pose is counted (before the step, after it, and for a future step)."""
+    j = StepJoiner(P, ("gate",), pose_in_tick=True)
+    j.add_pose(0, [9.0, 9.0])                       # an impostor's pose arrives first
+    j.add_pose(0, [0.5, 3.0])                       # the gate's
+    j.add_tick("gate", 0, tick(0, pose=[0.5, 3.0]))
+    j.add_pose(P, [7.0, 7.0])                      # impostor, future step, before the gate's tick
+    j.add_tick("gate", P, tick(P, pose=[0.4, 2.9]))   # step 1 is ready from its tick alone
+    steps = [(s.stamp, s.pose.tolist()) for s in run(j)]
+    assert steps == [(0, [0.5, 3.0]), (P, [0.4, 2.9])]
+    assert j.pose_conflicts == 2
+    j.add_pose(P, [0.4, 2.9])                      # the gate's own pose, late: no conflict
+    j.add_pose(0, [8.0, 8.0])                       # an impostor for a processed step: a conflict
+    assert j.pose_conflicts == 3
+    assert [c[0] for c in j.take_conflicts()] == [0, P, 0] and j.take_conflicts() == []
+
+
+def test_with_pose_in_tick_a_tick_without_pose_falls_back_to_the_topic():
+    j = StepJoiner(P, ("gate",), pose_in_tick=True)
+    j.add_tick("gate", 0, tick(0))
+    assert list(j.ready()) == []                    # observed, no pose in the tick: wait for the topic
+    j.add_pose(0, [1.0, 2.0])
+    assert [s.pose for s in run(j)] == [[1.0, 2.0]] and j.pose_conflicts == 0
+    j.add_tick("gate", P, tick(P, observed=False, pose=None))
+    assert [s.pose for s in run(j)] == [None]

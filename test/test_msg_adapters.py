@@ -226,14 +226,18 @@ def test_with_position_replaces_the_first_coordinates_only():
 # -- ticks and the controller state (byte-identical to the payload dicts they replace) -----------
 
 def test_tick_encodings_match_the_old_payloads_and_round_trip():
-    gate = encode_gate_tick("observation_gate", 50, True, False)
+    gate = encode_gate_tick("observation_gate", 50, True, False, np.array([0.5, 3.0]))
     assert gate.data == encode_json("blind_planner/tick", {"node": "observation_gate", "stamp_ns": 50,
-                                                           "observed": True, "dropped": False}).data
+                                                           "observed": True, "dropped": False,
+                                                           "pose": [0.5, 3.0]}).data
     assert decode_gate_tick(gate, "gate_tick") == (50, True, False)
     ident = encode_identification_tick("identification", 100, False, 3, np.array([0.5, -1.0]), 7)
     assert ident.data == encode_json("blind_planner/tick", {
         "node": "identification", "stamp_ns": 100, "observed": False, "abstraction_version": 3,
-        "excitation_u": [0.5, -1.0], "tile": 7}).data
+        "excitation_u": [0.5, -1.0], "tile": 7, "pose": None}).data
+    # the pose a tick carries must have the state dimension (it becomes pose k of the step)
+    with pytest.raises(MessageError, match="pose"):
+        decode_tick(encode_gate_tick("observation_gate", 0, True, False, [1.0, 2.0, 3.0]), "gate_tick", n=2)
     d = decode_tick(ident, "identification_tick", ("observed", "abstraction_version", "excitation_u"), m=2)
     assert d["excitation_u"] == [0.5, -1.0] and d["tile"] == 7 and d["stamp_ns"] == 100
     none = encode_identification_tick("identification", 0, True, 0, None, None)

@@ -324,7 +324,7 @@ class StandIn(Node):
         dist = float(np.linalg.norm(d))
         v = d / dist * min(2.0, dist / sc.dt) if dist > 0 else np.zeros(sc.n)
         u = np.clip(np.linalg.solve(dyn.g(x), v - dyn.f(x)), sc.input_box.lo, sc.input_box.hi)
-        tile = [int(np.floor(x[0])), int(np.floor(x[1]))]
+        tile = (int(np.floor(x[0])) + 8) * 16 + int(np.floor(x[1])) + 8   # 1 m cell id, see _cell
         blind = any(b.contains(x) for b in sc.blind_regions)
         self.state.publish(encode_json("blind_planner/status", {
             "node": "controller", "kind": "controller_state", "stamp_ns": stamp, "tile": tile,
@@ -334,6 +334,11 @@ class StandIn(Node):
 
 raise SystemExit(c.run_node(StandIn))
 """
+
+
+def _cell(tile_id: int) -> tuple[int, int]:
+    """The stand-in controller's 1 m cell (floor x1, floor x2) from its tile id (ids are integers)."""
+    return tile_id // 16 - 8, tile_id % 16 - 8
 
 
 def _closed_loop_run(case_study_path, out: Path):
@@ -362,7 +367,7 @@ def test_closed_loop_success_is_recorded_and_deterministic(case_study_path, tmp_
     assert 2.0 < ma["traversal_time_s"] < 3.5
     assert 0.7 < ma["blind_time_s"] < 1.3 and ma["blind_tiles_entered"] >= 1
     assert ma["blind_tiles_entered_source"] == "controller_state" and ma["final_error_m"] <= 0.2
-    assert ma["tiles_visited"][0] == [0, 6] and ma["tiles_visited"][-1][1] == 1
+    assert _cell(ma["tiles_visited"][0]) == (0, 6) and _cell(ma["tiles_visited"][-1])[1] == 1
     header, rows = _read_csv(a / "trajectory.csv")
     assert header == ["t", "x1", "x2", "u1", "u2", "observed", "tile", "mode"]
     assert len(rows) == ma["steps"] == ma["trajectory_rows"]

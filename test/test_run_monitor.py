@@ -281,3 +281,25 @@ def test_monitor_matching_late_still_gets_the_record_streams_once(scenario, tmp_
         if monitor is not None:
             monitor.destroy_node()
         feeder.destroy_node()
+
+
+def test_tracker_counts_rejections_per_node_and_topic_and_records_goal_rejections(scenario, tmp_path):
+    """Issue 13 item 8: every node's rejections reach metrics.json per node and topic, and goal
+    rejections and pose conflicts are events."""
+    tracker = RunTracker(scenario, tmp_path)
+    tracker.on_status({"node": "controller", "level": "warn", "event": "counters",
+                       "rejected": {"pose": 3}, "pose_conflicts": 0})
+    tracker.on_status({"node": "controller", "level": "warn", "event": "counters",
+                       "rejected": {"pose": 7, "blind_planner/policy": 1}, "pose_conflicts": 4})
+    tracker.on_status({"node": "observation_gate", "level": "warn", "message": "gating poses", "rejected": 2})
+    tracker.on_status({"node": "ssp_planner", "level": "warn", "event": "goal_rejected", "reason": "outside",
+                       "goal": [9.0, 0.0]})
+    tracker.note_rejected("/blind_planner/status", "bad json")
+    m = tracker.close()
+    assert m["rejections"] == {"controller": {"pose": 7, "blind_planner/policy": 1},
+                               "observation_gate": {"ground_truth/pose": 2},
+                               "run_monitor": {"/blind_planner/status": 1}}
+    assert m["rejected_messages"] == 11 and m["pose_conflicts"] == 4
+    names = [e["event"] for e in read_events(tmp_path / "events.jsonl")]
+    assert names.count("message_rejected") == 4   # first per (node, topic)
+    assert "goal_rejected" in names and "pose_conflict" in names

@@ -5,7 +5,6 @@ blind_planner.tools.ssp_benchmark sets an absolute precision of 1e-10 (sound val
 values can be compared to 1e-6. Run with ``-s`` to see the solve times (ours vs stormpy).
 """
 
-import time
 
 import numpy as np
 import pytest
@@ -80,10 +79,8 @@ def test_random_mdps(n, zero_cost_fraction):
 
 def test_random_mdp_100k():
     mdp, goal = random_mdp(100_000, seed=11)
-    t0 = time.perf_counter()
-    ours = check_against_stormpy(mdp, goal, exact_eval=False)
+    ours = check_against_stormpy(mdp, goal, exact_eval=False)   # speed: tools.ssp_benchmark, not a test
     assert ours.improper_states.size > 0
-    assert time.perf_counter() - t0 < 20.0
 
 
 @pytest.mark.parametrize("side", [10, 30, 100])

@@ -81,7 +81,11 @@ def test_node_survives_malformed_messages(node, topics, expected, node_processes
         else:
             for bad in BAD_STRINGS:
                 pub.publish(bad)
-    h.spin_for(2.0)
+    # delivery takes its time under load (reliable UDP, 100 kB documents): wait for the log lines
+    def logged() -> bool:
+        out = proc.output()
+        return all(out.count(f"[{topic}]") >= count for topic, count in expected.items())
+    h.spin_until(logged, 30.0)
     assert proc.alive(), proc.output()
     out = proc.output()
     for topic, count in expected.items():

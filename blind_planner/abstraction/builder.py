@@ -3,7 +3,9 @@ models (the identification node's algorithm, free of ROS).
 
 * Identified observed tiles: facet reachability under the identified model with the side/exit
   margins and the within-tile nonlinear remainder (paper eqs. reachOriginal1-4, docs/ARCHITECTURE.md §9.3);
-  certified facets weigh the exit-time bound (paper §III-C).
+  a tile identified from noisy poses also carries its identification error bound
+  (:class:`~blind_planner.models.identification.IdentificationError`), and its facets are certified for
+  every model within it (docs/ARCHITECTURE.md §4.4); certified facets weigh the exit-time bound (paper §III-C).
 * Unidentified observed tiles: predicted reachability from the Lipschitz bounds (paper eqs.
   reachableCondition / nonreachableCondition); certified facets weigh the worst-case time bound,
   uncertain ones the exploration weight (paper eq. uncertainWeights).
@@ -22,6 +24,7 @@ radii (proportional to the distance, eps_c to its square) little.
 from __future__ import annotations
 
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -39,7 +42,8 @@ from blind_planner.abstraction.document import (
 )
 from blind_planner.geometry.boxes import Box
 from blind_planner.geometry.partition import Partition, entry_facet_index
-from blind_planner.models.affine import AffineModel, ModelSet, predicted_model_set
+from blind_planner.models.affine import AffineModel, ModelSet, lipschitz_radii, predicted_model_set
+from blind_planner.models.identification import IdentificationError
 from blind_planner.reach import edge_weights
 from blind_planner.reach import facet as reachability
 from blind_planner.reach import predicted as predicted_reachability
@@ -53,6 +57,19 @@ REFRESH_TOL = 1e-9
 #: Relative slack on tile sizes when deciding that a facet is larger than the neighbour's entry facet
 #: (tile sizes are powers-of-two fractions of the coarse size; the slack absorbs their rounding).
 SIZE_RTOL = 1e-9
+
+#: Blind-facet results of this process by their exact inputs (tile id, box, facet, Theta, input box,
+#: margins, risk settings), least recently used dropped first: a facet whose Theta did not change is
+#: never solved twice, also across builders (e.g. the runs of one ``compare``). Results are deterministic
+#: functions of these inputs, so a hit returns what a solve would.
+BLIND_FACET_CACHE_SIZE = 4096
+_BLIND_FACET_CACHE: OrderedDict[bytes, BlindFacetSolution | None] = OrderedDict()
+
+
+def clear_blind_facet_cache() -> None:
+    """Forget every cached blind-facet result (benchmarks and tests that time cold solves)."""
+    _BLIND_FACET_CACHE.clear()
+
 
 #: Seed strides of the blind-tile Monte Carlo (:func:`blind_facet_seed`): each (tile, facet) gets its
 #: own stream, fixed by the ids alone, so a re-solve or a different build order draws the same
@@ -107,6 +124,8 @@ class AbstractionBuilder:
         self.target = scenario.target   # the goal the partition is refined toward (set_target changes it)
         self.partition.refine_segment(scenario.start, self.target, self.h_min)
         self.models: dict[int, AffineModel] = {}
+        #: identification error bounds of the tiles identified from noisy poses (docs/ARCHITECTURE.md §4.3)
+        self.errors: dict[int, IdentificationError] = {}
         self.version = 0
         #: (tile, facet) -> (reference distance, result, reference tile id, reference model)
         self._blind_cache: dict[tuple[int, int], tuple] = {}
@@ -121,6 +140,9 @@ class AbstractionBuilder:
         self.risk_seed = int(rk["seed"])
         self.blind_exit_margin = float(rk["blind_exit_margin"])
         self.robust_schedule = rk["schedule"] == "robust"
+        #: nominal-model method of the blind facets (blind.nominal_model.METHODS; "alternating_reference"
+        #: for the benchmark's baseline)
+        self.blind_method = "alternating"
         ex = scenario["exploration"]
         self.C_u, self.beta_u, self.p_prior = float(ex["C_u"]), float(ex["beta_u"]), float(ex["p_prior"])
         self.dt = scenario.dt
@@ -144,13 +166,40 @@ class AbstractionBuilder:
                 parent = self.partition.parent_of(parent)
             if parent is not None and parent in self.models:
                 self.models[tid] = self.models[parent].recentered(self.partition.box(tid).center)
+                if parent in self.errors:
+                    self.errors[tid] = self.errors[parent]
         for tid in list(self.models):
             if tid not in self.partition:
                 del self.models[tid]
+                self.errors.pop(tid, None)
         return self.partition.version != before
 
-    def add_identified(self, tile_id: int, model: AffineModel) -> None:
+    def add_identified(self, tile_id: int, model: AffineModel, error: IdentificationError | None = None) -> None:
+        """Store a tile's model; ``error``: its identification error bound (None: noise-free fit)."""
         self.models[tile_id] = model.recentered(self.partition.box(tile_id).center)
+        if error is None:
+            self.errors.pop(tile_id, None)
+        else:
+            self.errors[tile_id] = error
+
+    def prior_radii_for(self, tile_id: int) -> tuple[float, float] | None:
+        """``(eps_B, eps_c)`` within which :meth:`prior_for` lies of the tile's true ``(B, c)``.
+
+        The nearest identified tile's identification error (unshifted, zero for a noise-free fit) plus
+        the Lipschitz radii between the two centres (paper eq. dynamicsBounds, centred form, with the
+        ``A`` error of the reference not bounded, docs/ARCHITECTURE.md §4.3); None without a reference.
+        """
+        center = self.partition.box(tile_id).center
+        near = self.nearest_identified(center)
+        if near is None:
+            return None
+        ref_id, ref = near
+        _, eps_B, eps_c = lipschitz_radii(self.L_df, self.L_g, ref.x_ref, center)
+        err = self.errors.get(ref_id)
+        if err is not None:
+            e_B, e_c = err.radii()
+            eps_B, eps_c = eps_B + e_B, eps_c + e_c
+        return float(eps_B), float(eps_c)
 
     def nearest_identified(self, x) -> tuple[int, AffineModel] | None:
         """The identified tile whose centre is nearest ``x`` (ties: lowest id)."""
@@ -188,18 +237,24 @@ class AbstractionBuilder:
         labels: dict[int, list[str]] = {}
         exit_time: dict[int, np.ndarray] = {}
         controls: dict[int, np.ndarray] = {}
-        if ident:
-            lo = np.array([p.box(t).lo for t in ident])
-            hi = np.array([p.box(t).hi for t in ident])
-            batch = reachability.ModelBatch.from_models([self.models[t] for t in ident])
+        exact = [t for t in ident if t not in self.errors]
+        if exact:
+            lo = np.array([p.box(t).lo for t in exact])
+            hi = np.array([p.box(t).hi for t in exact])
+            batch = reachability.ModelBatch.from_models([self.models[t] for t in exact])
             rem = reachability.tile_remainder(lo, hi, batch.x_ref, self.input_box, self.L_df, self.L_g)
             fr = reachability.facet_reachability(lo, hi, batch, self.input_box, exit_margin=self.exit_margin,
                                                  side_margin=self.side_margin, remainder=rem)
             times = edge_weights.certified_time_bound(lo, hi, fr.exit_speed_guaranteed)
-            for i, t in enumerate(ident):
+            for i, t in enumerate(exact):
                 labels[t] = [CERTIFIED if fr.feasible[i, k] else EXCLUDED for k in range(2 * p.n)]
                 controls[t] = fr.vertex_controls[i]
                 exit_time[t] = np.where(fr.feasible[i], times[i], np.inf)
+        for t in ident:
+            if t in self.errors:
+                feasible, controls[t], times = self._certify_with_error(p.box(t), self.models[t], self.errors[t])
+                labels[t] = [CERTIFIED if feasible[k] else EXCLUDED for k in range(2 * p.n)]
+                exit_time[t] = np.where(feasible, times, np.inf)
         stats.identified_tiles = len(ident)
         if pred:
             lab, times = self._predicted_labels(pred)
@@ -242,6 +297,47 @@ class AbstractionBuilder:
         self.stats = stats
         target_tile = p.locate(self.target)
         return Abstraction(self.version, stamp_ns, infos, target_tile, p.version)
+
+    def certified_exits(self, tile_id: int, model: AffineModel, error: IdentificationError | None = None) -> np.ndarray:
+        """(2n,) bool: the facets of ``tile_id`` with a neighbour that ``model`` (with ``error``) would certify.
+
+        Lets the identification core keep collecting samples while a noisy fit's bound still excludes
+        every exit that the fit itself would allow (docs/ARCHITECTURE.md §4.3).
+        """
+        box = self.partition.box(tile_id)
+        model = model.recentered(box.center)
+        if error is None:
+            rem = reachability.tile_remainder(box.lo[None], box.hi[None], model.x_ref[None], self.input_box,
+                                              self.L_df, self.L_g)
+            feasible = reachability.facet_reachability(
+                box.lo[None], box.hi[None], reachability.ModelBatch.from_models([model]), self.input_box,
+                exit_margin=self.exit_margin, side_margin=self.side_margin, remainder=rem).feasible[0]
+        else:
+            feasible = self._certify_with_error(box, model, error)[0]
+        return np.array([bool(feasible[k]) and bool(self.partition.neighbors(tile_id, k))
+                         for k in range(2 * self.partition.n)])
+
+    def _certify_with_error(self, box: Box, model: AffineModel, error: IdentificationError):
+        """Facet reachability of a noisily identified tile for every model within its error bound.
+
+        Paper eqs. reachOriginal1-4 with the margins and the within-tile remainder as for any identified
+        tile, plus the worst case of the identification error at each vertex control:
+        ``eps_c + eps_B ||u_j - u_ref||`` (docs/ARCHITECTURE.md §4.4). Solved as the robust vertex
+        conditions over Frobenius balls (:func:`reach.facet.robust_facet_reachability`) in the shifted input
+        ``u - u_ref``, whose norm is bounded on cells split at the origin. Returns ``(feasible (2n,),
+        vertex controls (2n, 2^n, m), exit-time bounds (2n,))``.
+        """
+        u_ref = np.asarray(error.u_ref, dtype=float)
+        shifted = AffineModel(model.A, model.B, model.c + model.B @ u_ref, model.x_ref)
+        ubox = Box(self.input_box.lo - u_ref, self.input_box.hi - u_ref)
+        lo, hi = box.lo[None], box.hi[None]
+        rem = reachability.tile_remainder(lo, hi, model.x_ref[None], self.input_box, self.L_df, self.L_g)
+        fr = reachability.robust_facet_reachability(
+            lo, hi, reachability.ModelBatch.from_models([shifted]), np.array([0.0, error.eps_B, error.eps_c]),
+            ubox, exit_margin=self.exit_margin, side_margin=self.side_margin, remainder=rem,
+            cells=reachability.input_cells_about_origin(ubox))
+        times = edge_weights.certified_time_bound(lo, hi, fr.exit_speed_guaranteed)
+        return fr.feasible[0], fr.vertex_controls[0] + u_ref, times[0]
 
     def _facet_larger(self, tile: int, k: int, nbr: int) -> bool:
         mine = self.partition.box(tile)
@@ -319,11 +415,34 @@ class AbstractionBuilder:
         extent = np.asarray(nb.overlap_hi) - np.asarray(nb.overlap_lo)
         return float(np.prod(extent[extent > 0])) if np.any(extent > 0) else 0.0
 
+    def _blind_facet_key(self, tile_id: int, box: Box, k: int, theta: ModelSet) -> bytes:
+        """Everything a blind-facet result depends on: the seed's tile id, the box, the facet, Theta,
+        the input box, the margins and the risk settings (see :data:`BLIND_FACET_CACHE_SIZE`)."""
+        c = theta.center
+        arrays = (box.lo, box.hi, c.A, c.B, c.c, c.x_ref, self.input_box.lo, self.input_box.hi,
+                  np.array([theta.eps_A, theta.eps_B, theta.eps_c, self.side_margin, self.blind_exit_margin, self.dt],
+                           dtype=float))
+        head = repr((int(tile_id), int(k), self.blind_method, self.estimator, self.n_samples, self.risk_seed,
+                     self.robust_schedule))
+        return head.encode() + b"".join(np.ascontiguousarray(a, dtype=float).tobytes() for a in arrays)
+
     def _solve_blind_facet(self, tile_id: int, box: Box, k: int, theta: ModelSet) -> BlindFacetSolution | None:
+        """The cached result for exactly these inputs, else :meth:`_solve_blind_facet_uncached`."""
+        key = self._blind_facet_key(tile_id, box, k, theta)
+        if key in _BLIND_FACET_CACHE:
+            _BLIND_FACET_CACHE.move_to_end(key)
+            return _BLIND_FACET_CACHE[key]
+        solved = self._solve_blind_facet_uncached(tile_id, box, k, theta)
+        _BLIND_FACET_CACHE[key] = solved
+        while len(_BLIND_FACET_CACHE) > BLIND_FACET_CACHE_SIZE:
+            _BLIND_FACET_CACHE.popitem(last=False)
+        return solved
+
+    def _solve_blind_facet_uncached(self, tile_id: int, box: Box, k: int, theta: ModelSet) -> BlindFacetSolution | None:
         from blind_planner.blind import exit_probability
         from blind_planner.blind.nominal_model import select_nominal_model, worst_case_exit_time
 
-        sol = select_nominal_model(box, k, theta, self.input_box, method="alternating",
+        sol = select_nominal_model(box, k, theta, self.input_box, method=self.blind_method,
                                    side_margin=self.side_margin, exit_margin=self.blind_exit_margin)
         if not sol.admissible:
             return None

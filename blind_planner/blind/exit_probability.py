@@ -28,6 +28,7 @@ from blind_planner.blind.schedule import (
     OpenLoopSchedule,
     build_schedule,
     expm_small,
+    robust_legs,
 )
 from blind_planner.errors import ShapeError
 from blind_planner.geometry.boxes import Box, incidence
@@ -308,6 +309,201 @@ def rollout_first_exit(
     return labels, times, points
 
 
+
+def rollout_first_exit_entries(
+    box: Box,
+    schedules: list[OpenLoopSchedule],
+    samples: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+    x_ref,
+    entry_states,
+    substeps: int = ROLLOUT_SUBSTEPS,
+    tail: str = "hold",
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """:func:`rollout_first_exit` of several (schedule, entry state, model samples) at once.
+
+    Entry ``e`` plays ``schedules[e]`` from ``entry_states[e]`` (at the schedule's ``t0``, default
+    time cap) under its own samples ``samples[e] = (A, B, c)``; all schedules must share ``t0`` and
+    ``dt``. One time loop advances every sample: the result per entry is the one
+    :func:`rollout_first_exit` returns for it alone, bit for bit (same step matrices, computed per
+    entry as there; same arithmetic per sample; tested). Exact flow only (no remainder field).
+    Returns ``[(labels, times, points)]`` per entry.
+    """
+    if tail not in ("hold", "zero"):
+        raise ValueError(f"tail: expected 'hold' or 'zero', got {tail!r}")
+    E = len(schedules)
+    if not (E == len(samples) == len(entry_states)) or E == 0:
+        raise ValueError("rollout_first_exit_entries: need one schedule, sample set and entry state per entry")
+    t0, dt = schedules[0].t0, schedules[0].dt
+    if any(sc.t0 != t0 or sc.dt != dt for sc in schedules):
+        raise ValueError("rollout_first_exit_entries: every schedule must share t0 and dt")
+    x_ref = np.asarray(x_ref, dtype=float)
+    sizes = [int(np.asarray(smp[2]).shape[0]) for smp in samples]
+    n = int(np.asarray(samples[0][2]).shape[1])
+    m = int(np.asarray(samples[0][1]).shape[-1])
+    starts = np.concatenate(([0], np.cumsum(sizes)))
+    N = int(starts[-1])
+    x0 = np.empty((N, n))
+    t_end = np.empty(E)
+    for e, (sc, xe) in enumerate(zip(schedules, entry_states)):
+        xe = np.asarray(xe, dtype=float).reshape(-1)
+        if xe.shape != (n,):
+            raise ShapeError(f"entry_states[{e}]: expected shape ({n},), got {xe.shape}")
+        if not box.contains(xe, tol=CONTAINS_TOL):
+            raise ValueError(f"entry_state {xe.tolist()} is not in the tile {box.bounds()}")
+        x0[starts[e]:starts[e + 1]] = xe
+        t_end[e] = t0 + float(max(TIME_CAP_FACTOR * (sc.end_time - t0), MIN_TIME_CAP_S))
+    group = np.repeat(np.arange(E), sizes)
+    h_nom = dt / max(1, int(substeps))
+    cache: dict[float, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+    def exact_step(h):
+        key = round(h, 12)
+        if key not in cache:   # per entry, as rollout_first_exit scales each entry's batch on its own
+            parts = []
+            for (A, B, c) in samples:
+                A, B, c = np.asarray(A, float), np.asarray(B, float), np.asarray(c, float)
+                Ne = c.shape[0]
+                M = np.zeros((Ne, n + m + 1, n + m + 1))
+                M[:, :n, :n] = A
+                M[:, :n, n:n + m] = B
+                M[:, :n, -1] = c - np.einsum("sij,j->si", A, x_ref)
+                Ex = expm_small(M * h)
+                parts.append((Ex[:, :n, :n], Ex[:, :n, n:n + m], Ex[:, :n, -1]))
+            cache[key] = tuple(np.concatenate([pt[i] for pt in parts]) for i in range(3))
+        return cache[key]
+
+    def input_at(e, t):
+        sc = schedules[e]
+        u = sc.input_at(t)
+        if u is None:
+            return sc.inputs[-1] if tail == "hold" else np.zeros(m)
+        return u
+
+    labels = np.full(N, -1, dtype=int)
+    times = np.full(N, np.nan)
+    points = np.full((N, n), np.nan)
+    normals, offsets = box.normals, box.offsets
+    idx = np.arange(N)                       # samples still inside, in entry order
+    x = x0.copy()
+    g_prev = np.minimum(x @ normals.T - offsets, 0.0)
+    steps: dict[float, tuple] = {}
+
+    def blocks():
+        """Slices of the compact arrays per entry (idx stays sorted, so each entry is contiguous)."""
+        cut = np.searchsorted(group[idx], np.arange(E + 1))
+        return [(e, slice(int(cut[e]), int(cut[e + 1]))) for e in range(E) if cut[e + 1] > cut[e]]
+
+    blk = blocks()
+    live = np.ones(N, dtype=bool)   # of the compact arrays: still inside (exited samples are dropped lazily)
+
+    def compact():
+        nonlocal idx, x, g_prev, live, blk
+        idx, x, g_prev = idx[live], x[live], g_prev[live]
+        live = np.ones(idx.size, dtype=bool)
+        steps.clear()
+        blk = blocks()
+
+    t = t0
+    while idx.size:
+        live &= t < t_end[group[idx]] - 1e-12   # time cap reached: stuck
+        k = int(np.floor((t - t0) / dt + 1e-9))
+        grid_next = t0 + (k + 1) * dt
+        t_next_e = np.minimum(grid_next, t_end)
+        spans = {float(t_next_e[e]) for e, _ in blk}
+        if 2 * int(np.count_nonzero(live)) < live.size or (len(spans) > 1 and not np.all(live)):
+            compact()
+            if not idx.size:
+                break
+            spans = {float(t_next_e[e]) for e, _ in blk}
+        u_of = {e: input_at(e, t) for e, _ in blk}   # constant over the control period
+        if len(spans) > 1:   # some entry's time cap ends inside this period: advance it on its own
+            parts = []
+            for tn in sorted(spans):
+                sel = np.isin(group[idx], [e for e, _ in blk if float(t_next_e[e]) == tn])
+                parts.append(_advance_period(idx[sel], x[sel], g_prev[sel], group, t, tn, h_nom, exact_step,
+                                             u_of, normals, offsets, labels, times, points))
+            idx = np.concatenate([pt[0] for pt in parts])
+            order = np.argsort(idx, kind="stable")
+            idx = idx[order]
+            x = np.concatenate([pt[1] for pt in parts])[order]
+            g_prev = np.concatenate([pt[2] for pt in parts])[order]
+            live = np.ones(idx.size, dtype=bool)
+            steps.clear()
+            blk = blocks()
+        else:
+            t_next = spans.pop()
+            u_blocks = [(sl, u_of[e]) for e, sl in blk]
+            span = t_next - t
+            nsub = max(1, int(np.ceil(span / h_nom - 1e-9)))
+            h = span / nsub
+            for _ in range(nsub):
+                key = round(h, 12)
+                if key not in steps:
+                    steps[key] = tuple(arr[idx] for arr in exact_step(h))
+                Phi, Gam, gam = steps[key]
+                xn = np.einsum("sij,sj->si", Phi, x)
+                for sl, u in u_blocks:
+                    xn[sl] += Gam[sl] @ u
+                xn += gam
+                g_new = xn @ normals.T - offsets
+                out = np.any(g_new > 0, axis=1) & live
+                if np.any(out):
+                    _record_exits(out, idx, x, xn, g_prev, g_new, t, h, labels, times, points)
+                    live &= ~out
+                x, g_prev = xn, g_new
+                t += h
+                n_live = int(np.count_nonzero(live))
+                if n_live == 0:
+                    idx = idx[:0]
+                    break
+                if 2 * n_live < live.size:   # compact once half the rows are dead weight
+                    compact()
+                    u_blocks = [(sl, u_of[e]) for e, sl in blk]
+        t = grid_next   # rollout_first_exit sets t = min(grid, t_end): an entry ended here leaves next pass
+    return [(labels[starts[e]:starts[e + 1]], times[starts[e]:starts[e + 1]], points[starts[e]:starts[e + 1]])
+            for e in range(E)]
+
+
+def _record_exits(out, idx, x, xn, g_prev, g_new, t, h, labels, times, points) -> None:
+    """First facet crossed by the samples ``out`` between two states (linear interpolation)."""
+    gp, gn = g_prev[out], g_new[out]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        frac = np.where(gn > 0, gp / (gp - gn), np.inf)
+    f = np.argmin(frac, axis=1)
+    fr = np.clip(frac[np.arange(f.size), f], 0.0, 1.0)
+    o = idx[out]
+    labels[o] = f
+    times[o] = t + fr * h
+    points[o] = x[out] + fr[:, None] * (xn[out] - x[out])
+
+
+def _advance_period(idx, x, g_prev, group, t, t_next, h_nom, exact_step, u_of, normals, offsets,
+                    labels, times, points):
+    """One control period ``[t, t_next)`` for the samples ``idx`` (sorted), entry by entry."""
+    span = t_next - t
+    nsub = max(1, int(np.ceil(span / h_nom - 1e-9)))
+    h = span / nsub
+    for _ in range(nsub):
+        if not idx.size:
+            break
+        Phi, Gam, gam = (arr[idx] for arr in exact_step(h))
+        xn = np.einsum("sij,sj->si", Phi, x)
+        g = group[idx]
+        for e in np.unique(g):
+            sl = g == e
+            xn[sl] += Gam[sl] @ u_of[int(e)]
+        xn += gam
+        g_new = xn @ normals.T - offsets
+        out = np.any(g_new > 0, axis=1)
+        if np.any(out):
+            _record_exits(out, idx, x, xn, g_prev, g_new, t, h, labels, times, points)
+            keep = ~out
+            idx, x, g_prev = idx[keep], xn[keep], g_new[keep]
+        else:
+            x, g_prev = xn, g_new
+        t += h
+    return idx, x, g_prev
+
 def rollout_exit_probabilities(
     box: Box,
     schedule_or_vertex_inputs,
@@ -381,6 +577,7 @@ def tile_rollout_probabilities(
     remainder: float = 0.0,
     max_time: float = MAX_SCHEDULE_TIME_S,
     substeps: int = ROLLOUT_SUBSTEPS,
+    batched: bool = True,
 ) -> ExitProbabilities:
     """Rollout probabilities of one blind action, pooled over entry states (docs/ARCHITECTURE.md §9.6).
 
@@ -389,7 +586,9 @@ def tile_rollout_probabilities(
     ``input_box`` if given). ``entry_states`` ``(E, n)`` default to
     :func:`default_entry_states` (a blind tile's action does not know where its path will enter);
     the samples are split evenly over them (seeded per entry) and the counts pooled, so ``p`` is the
-    average over entries. Raises ValueError for an inadmissible solution.
+    average over entries. ``batched`` (default) rolls every entry's samples out in one time loop
+    (:func:`rollout_first_exit_entries`, same counts as one rollout per entry; not with a
+    ``remainder`` field). Raises ValueError for an inadmissible solution.
     """
     if not getattr(solution, "admissible", False) or solution.model is None:
         raise ValueError("tile_rollout_probabilities: the solution is inadmissible (no model / inputs)")
@@ -400,13 +599,23 @@ def tile_rollout_probabilities(
     per = max(1, n_samples // len(entries))
     counts = np.zeros(2 * box.n)
     n_stuck, total = 0.0, 0
-    for entry, s in zip(entries, seeds):
-        schedule = build_schedule(entry, [leg], dt, max_time, robust=robust, input_box=input_box)
-        r = rollout_exit_probabilities(box, schedule, theta, entry, per, int(s), substeps=substeps,
-                                       remainder=remainder)
-        counts += np.rint(r.raw * per)
-        n_stuck += r.stuck * per
-        total += per
+    # The robust inputs depend on the leg only: chosen once, not once per entry (same schedules).
+    legs = robust_legs([leg], input_box) if robust else [leg]
+    schedules = [build_schedule(entry, legs, dt, max_time) for entry in entries]
+    if batched and remainder <= 0:
+        samples = [sample_model_set(theta, per, np.random.default_rng(int(s))) for s in seeds]
+        results = rollout_first_exit_entries(box, schedules, samples, theta.center.x_ref, entries, substeps)
+        for labels, _, _ in results:
+            counts += np.rint(np.array([np.sum(labels == k) for k in range(2 * box.n)]) / per * per)
+            n_stuck += float(np.mean(labels < 0)) * per   # as the per-entry path accumulates it
+            total += per
+    else:
+        for entry, s, schedule in zip(entries, seeds, schedules):
+            r = rollout_exit_probabilities(box, schedule, theta, entry, per, int(s), substeps=substeps,
+                                           remainder=remainder)
+            counts += np.rint(r.raw * per)
+            n_stuck += r.stuck * per
+            total += per
     raw = counts / total
     return ExitProbabilities(raw.copy(), wilson_halfwidth(counts, total), raw, total, float(n_stuck / total),
                              "rollout_robust" if robust else "rollout", False)

@@ -29,7 +29,7 @@ Departures from the paper's text (docs/ARCHITECTURE.md §9.1, §9.5):
 * A component with ``eps = 0`` is a single point: its shift is 0, its ``rho`` is reported as 1 and
   it does not enter the objective.
 
-Two solvers: ``method="slsqp"`` (SciPy SLSQP on the full non-convex problem, as in the paper, from
+Solvers: ``method="slsqp"`` (SciPy SLSQP on the full non-convex problem, as in the paper, from
 several starts) and ``method="alternating"`` (exploits the structure, cvxpy/CLARABEL): the only
 bilinear terms are ``C_B u_j`` and ``rho_B ||u_j||``, so
 
@@ -43,6 +43,13 @@ bilinear terms are ``C_B u_j`` and ``rho_B ||u_j||``, so
 
 Every accepted point is verified in numpy against the exact constraints, so the objective never
 decreases and a returned solution is feasible for the caller's margins.
+
+``method="alternating"`` solves these sub-problems on cvxpy Parameter problems compiled once per
+shape for the whole process (:class:`_CompiledSolver`, :mod:`blind_planner.blind.compiled_conic`);
+``method="alternating_reference"`` is the same method with a new cvxpy Problem per facet
+(:class:`_AlternatingSolver`, the implementation before; kept for comparison). They return the same
+admissibility and, wherever the reference converges, log-volumes within 1e-6; the vertex inputs of
+the optimum are not unique (docs/ARCHITECTURE.md §4.7).
 """
 
 from __future__ import annotations
@@ -59,7 +66,7 @@ from blind_planner.geometry.boxes import Box, facet_axis_side, incidence
 from blind_planner.models.affine import AffineModel, ModelSet
 
 #: Methods accepted by :func:`select_nominal_model`.
-METHODS = ("alternating", "slsqp")
+METHODS = ("alternating", "alternating_reference", "slsqp")
 
 #: Internal tightening (m/s) of every row inside the solvers, so that solver tolerances never
 #: make a returned solution violate the caller's margins.
@@ -574,11 +581,12 @@ def _rho_b_candidates(rho_B: float, cap: float) -> list[float]:
     return sorted({float(v) for v in up + down if 0.0 < v <= cap} | {float(rho_B)}, reverse=True)
 
 
-def _solve_alternating(p: _Problem, U0: np.ndarray, max_iter: int, tol: float):
+def _solve_alternating(p: _Problem, U0: np.ndarray, max_iter: int, tol: float, solver=None):
     """Alternate step C (u fixed) and step U (C_B fixed, with a 1-D search over rho_B); when they
     stall, linearised joint steps. Every accepted point is verified, so the objective never decreases.
+    ``solver``: the sub-problems (default :class:`_AlternatingSolver`, the reference).
     Returns ``(best, objective history per round, number of convex solves)``."""
-    solver = _AlternatingSolver(p)
+    solver = _AlternatingSolver(p) if solver is None else solver
     best, history = None, []
 
     def _accept(CA, CB, Cc, rho, U):
@@ -679,6 +687,321 @@ def _polish_exit_speed(p: _Problem, CA, CB, Cc, rho, U) -> np.ndarray:
 
     return U_new if speed(U_new) > speed(U) else U
 
+
+# --------------------------------------------------------------------------------------------------
+# Method 2 (default): the same alternating method on sub-problems compiled once per shape
+# --------------------------------------------------------------------------------------------------
+
+#: Compiled sub-problems, one set per shape key (see :func:`_compiled_key`), shared by every blind
+#: facet of that shape in the process.
+_COMPILED: dict[tuple, dict] = {}
+
+
+def _compiled_key(p: _Problem) -> tuple:
+    """What fixes the structure of the sub-problems: dimensions, the row pattern of the exit facet
+    (vertex of each row, exit rows, row normals) and which radii are positive."""
+    return (p.n, p.m, tuple(p.J.tolist()), tuple(p.rows.is_exit.tolist()), tuple(p.H.ravel().tolist()),
+            tuple(p.active.tolist()))
+
+
+def _facet_parameters(cp, n: int, R: int, act) -> dict:
+    """Parameters every sub-problem shares: the data of one blind facet (tile, facet, Theta, margins)."""
+    P = {"hb": cp.Parameter(R), "margin": cp.Parameter(R), "KA": cp.Parameter((R, n * n)),
+         "wA": cp.Parameter(R, nonneg=True), "ec": cp.Parameter(R, nonneg=True)}
+    for k in range(3):
+        if act[k]:
+            P[f"eps{k}"] = cp.Parameter(nonneg=True)
+    return P
+
+
+def _ball(cp, P, k: int, x, r):
+    return [cp.norm(x, 2) + r * P[f"eps{k}"] <= P[f"eps{k}"], r <= 1]
+
+
+def _compile_step_c(cp, p: _Problem) -> dict:
+    """Step C (inputs fixed) as in :meth:`_AlternatingSolver._build_step_c`, facet data as Parameters."""
+    n, m, R, act = p.n, p.m, p.J.size, p.active
+    P = _facet_parameters(cp, n, R, act)
+    P["u_const"] = cp.Parameter(R)
+    P["KB"] = cp.Parameter((R, n * m))
+    P["uB"] = cp.Parameter(R, nonneg=True)   # eps_B ||u_j|| of row r
+    V = {}
+    lhs = P["hb"] + P["u_const"]
+    cons, obj, rho = [], 0, []
+    for k, (size, coef) in enumerate(((n * n, P["KA"]), (n * m, P["KB"]), (n, p.H))):
+        if not act[k]:
+            rho.append(None)
+            continue
+        x = cp.Variable(size)
+        r = cp.Variable(nonneg=True)
+        V[k] = (x, r)
+        lhs = lhs + coef @ x
+        cons += _ball(cp, P, k, x, r)
+        obj = obj + p.dims[k] * cp.log(r)
+        rho.append(r)
+    rad = 0
+    if act[0]:
+        rad = rad + cp.multiply(P["wA"], rho[0])
+    if act[1]:
+        rad = rad + cp.multiply(P["uB"], rho[1])
+    if act[2]:
+        rad = rad + cp.multiply(P["ec"], rho[2])
+    cons.append(lhs + cp.multiply(p.hn, rad) <= -P["margin"])
+    return {"params": P, "vars": V, "problem": cp.Problem(cp.Maximize(obj), cons)}
+
+
+def _compile_step_u(cp, p: _Problem) -> dict:
+    """Step U (C_B, rho_B fixed) as in :meth:`_AlternatingSolver._build_step_u`."""
+    n, m, nv, R, act = p.n, p.m, p.nv, p.J.size, p.active
+    P = _facet_parameters(cp, n, R, act)
+    P["G"] = cp.Parameter((R, m))
+    P["rB_eps"] = cp.Parameter(nonneg=True)
+    P["lo"], P["hi"] = cp.Parameter((nv, m)), cp.Parameter((nv, m))
+    U = cp.Variable((nv, m))
+    V = {"U": U}
+    Ur = U[p.J, :]
+    lhs = P["hb"] + cp.sum(cp.multiply(P["G"], Ur), axis=1)
+    cons = [U >= P["lo"], U <= P["hi"]]
+    obj = 0
+    rad = P["rB_eps"] * cp.norm(Ur, 2, axis=1)
+    for k, (size, coef) in ((0, (n * n, P["KA"])), (2, (n, p.H))):
+        if not act[k]:
+            continue
+        x = cp.Variable(size)
+        r = cp.Variable(nonneg=True)
+        V[k] = (x, r)
+        lhs = lhs + coef @ x
+        cons += _ball(cp, P, k, x, r)
+        obj = obj + p.dims[k] * cp.log(r)
+        rad = rad + cp.multiply(P["wA"] if k == 0 else P["ec"], r)
+    cons.append(lhs + cp.multiply(p.hn, rad) <= -P["margin"])
+    return {"params": P, "vars": V, "problem": cp.Problem(cp.Maximize(obj), cons)}
+
+
+def _compile_step_joint(cp, p: _Problem) -> dict:
+    """Joint step as in :meth:`_AlternatingSolver._build_step_joint`, made DPP: the linearised
+    ``rho_B ||u||`` term ``||u^k|| (rho_B - rho_B^k)`` is written ``uB rho_B - uB rho_B^k`` with both
+    coefficients as Parameters (a Parameter times ``rho_B - rho_B^k`` is not DPP)."""
+    n, m, nv, R, act = p.n, p.m, p.nv, p.J.size, p.active
+    P = _facet_parameters(cp, n, R, act)
+    P["G"] = cp.Parameter((R, m))          # h_r^T (B* + C_B^k)
+    P["KB"] = cp.Parameter((R, n * m))     # vec(h_r u_j^k^T)
+    P["const"] = cp.Parameter(R)           # -h_r^T C_B^k u_j^k
+    P["uB"] = cp.Parameter(R, nonneg=True)  # eps_B ||u_j^k||
+    P["uB_rho0"] = cp.Parameter(R)          # eps_B ||u_j^k|| rho_B^k
+    P["rB_eps"] = cp.Parameter(nonneg=True)  # rho_B^k eps_B
+    P["U0"] = cp.Parameter((nv, m))
+    P["b0"] = cp.Parameter(n * m)
+    P["rho0"] = cp.Parameter()
+    P["du"], P["db"], P["dr"] = (cp.Parameter(nonneg=True) for _ in range(3))
+    P["lo"], P["hi"] = cp.Parameter((nv, m)), cp.Parameter((nv, m))
+    U = cp.Variable((nv, m))
+    V = {"U": U}
+    Ur = U[p.J, :]
+    lhs = P["hb"] + cp.sum(cp.multiply(P["G"], Ur), axis=1) + P["const"]
+    rad = P["rB_eps"] * cp.norm(Ur, 2, axis=1)
+    cons = [U >= P["lo"], U <= P["hi"], cp.abs(U - P["U0"]) <= P["du"]]
+    obj = 0
+    for k, (size, coef) in enumerate(((n * n, P["KA"]), (n * m, P["KB"]), (n, p.H))):
+        if not act[k]:
+            continue
+        x = cp.Variable(size)
+        r = cp.Variable(nonneg=True)
+        V[k] = (x, r)
+        cons += _ball(cp, P, k, x, r)
+        obj = obj + p.dims[k] * cp.log(r)
+        lhs = lhs + coef @ x
+        if k == 0:
+            rad = rad + cp.multiply(P["wA"], r)
+        elif k == 1:
+            rad = rad + cp.multiply(P["uB"], r) - P["uB_rho0"]
+            cons += [cp.norm(x - P["b0"], 2) <= P["db"], cp.abs(r - P["rho0"]) <= P["dr"]]
+        else:
+            rad = rad + cp.multiply(P["ec"], r)
+    cons.append(lhs + cp.multiply(p.hn, rad) <= -P["margin"])
+    return {"params": P, "vars": V, "problem": cp.Problem(cp.Maximize(obj), cons)}
+
+
+def _compile_polish(cp, p: _Problem) -> dict:
+    """The exit-speed polish of :func:`_polish_exit_speed` with the model and radii as Parameters."""
+    m, nv, R = p.m, p.nv, p.J.size
+    P = {"base": cp.Parameter(R), "G": cp.Parameter((R, m)), "rB_eps": cp.Parameter(nonneg=True),
+         "rad0": cp.Parameter(R), "margin": cp.Parameter(R), "lo": cp.Parameter((nv, m)),
+         "hi": cp.Parameter((nv, m))}
+    U = cp.Variable((nv, m))
+    t = cp.Variable()
+    Ur = U[p.J, :]
+    rad = P["rB_eps"] * cp.norm(Ur, 2, axis=1) + P["rad0"]
+    lhs = P["base"] + cp.sum(cp.multiply(P["G"], Ur), axis=1) + cp.multiply(p.hn, rad)
+    ex = p.rows.is_exit
+    cons = [lhs[~ex] <= -P["margin"][~ex], lhs[ex] <= -t, U >= P["lo"], U <= P["hi"]]
+    return {"params": P, "vars": {"U": U, "t": t}, "problem": cp.Problem(cp.Maximize(t), cons)}
+
+
+_COMPILERS = {"c": _compile_step_c, "u": _compile_step_u, "j": _compile_step_joint, "polish": _compile_polish}
+
+
+def _compiled(p: _Problem, kind: str) -> dict:
+    """The compiled sub-problem ``kind`` for the shape of ``p`` (built and compiled on first use)."""
+    from blind_planner.blind.compiled_conic import CompiledConic
+
+    key = (kind, *_compiled_key(p))
+    entry = _COMPILED.get(key)
+    if entry is None:
+        import cvxpy as cp
+
+        entry = _COMPILERS[kind](cp, p)
+        used = {par.id for par in entry["problem"].parameters()}
+        entry["params"] = {name: par for name, par in entry["params"].items() if par.id in used}
+        variables = [v for v in entry["problem"].variables()]
+        entry["conic"] = CompiledConic(entry["problem"], variables)
+        _COMPILED[key] = entry
+    return entry
+
+
+class _CompiledSolver:
+    """The sub-problems of :class:`_AlternatingSolver` (same formulation, same step interface), taken
+    from the process-wide compiled set for this shape and solved through Clarabel directly; results
+    of repeated identical calls within one facet solve are reused."""
+
+    def __init__(self, p: _Problem):
+        from blind_planner.blind.compiled_conic import ClarabelSession
+
+        self.p = p
+        self.n_solves = 0
+        self.n_reused = 0
+        self.session = ClarabelSession()   # one Clarabel solver per sub-problem, as cvxpy keeps per Problem
+        self._memo: dict[tuple, object] = {}
+        j = p.J
+        eps = p.eps
+        # The facet's constant data, written into each sub-problem before it is solved.
+        self._facet = {"hb": np.einsum("ri,ri->r", p.H, p.base), "margin": p.margin, "KA": p.KA,
+                       "wA": p.eps[0] * p.w_norm[j], "ec": p.eps[2] * np.ones(j.size),
+                       "lo": np.broadcast_to(p.u_lo, (p.nv, p.m)), "hi": np.broadcast_to(p.u_hi, (p.nv, p.m))}
+        for k in range(3):
+            self._facet[f"eps{k}"] = eps[k]
+
+    def _prepare(self, kind: str, values: dict):
+        entry = _compiled(self.p, kind)
+        cc, params = entry["conic"], entry["params"]
+        for name, par in params.items():
+            if name in values:
+                cc.set(par, values[name])
+            else:
+                cc.set(par, self._facet[name])
+        return entry, cc
+
+    def _solve(self, cc) -> bool:
+        self.n_solves += 1
+        return cc.solve(self.session)
+
+    def _recall(self, key):
+        hit = self._memo.get(key, _MISSING)
+        if hit is not _MISSING:
+            self.n_reused += 1
+        return hit
+
+    def step_c(self, U):
+        """Best ``(C_A, C_B, C_c, rho)`` for fixed inputs ``U``, or None."""
+        key = ("c", np.asarray(U, dtype=float).tobytes())
+        hit = self._recall(key)
+        if hit is not _MISSING:
+            return hit
+        p = self.p
+        j = p.J
+        vals = {"u_const": np.einsum("rm,rm->r", p.H @ p.theta.center.B, U[j]),
+                "KB": np.einsum("rp,rq->rpq", p.H, U[j]).reshape(-1, p.n * p.m),
+                "uB": p.eps[1] * np.linalg.norm(U[j], axis=1)}
+        entry, cc = self._prepare("c", vals)
+        out = None
+        if self._solve(cc):
+            C = [np.zeros((p.n, p.n)), np.zeros((p.n, p.m)), np.zeros(p.n)]
+            rho = np.ones(3)
+            shapes = [(p.n, p.n), (p.n, p.m), (p.n,)]
+            for k, (x, r) in entry["vars"].items():
+                C[k] = np.asarray(cc.value(x)).reshape(shapes[k])
+                rho[k] = float(np.clip(cc.value(r), 0.0, 1.0))
+            out = (C[0], C[1], C[2], rho)
+        self._memo[key] = out
+        return out
+
+    def step_u(self, CB, rho_B):
+        """Best ``(C_A, C_c, rho, U)`` for fixed ``C_B`` and ``rho_B``, or None."""
+        key = ("u", np.asarray(CB, dtype=float).tobytes(), float(rho_B))
+        hit = self._recall(key)
+        if hit is not _MISSING:
+            return hit
+        p = self.p
+        vals = {"G": p.H @ (p.theta.center.B + CB), "rB_eps": float(rho_B * p.eps[1])}
+        entry, cc = self._prepare("u", vals)
+        out = None
+        if self._solve(cc):
+            V = entry["vars"]
+            CA, Cc = np.zeros((p.n, p.n)), np.zeros(p.n)
+            rho = np.array([1.0, rho_B if p.active[1] else 1.0, 1.0])
+            if 0 in V:
+                x, r = V[0]
+                CA, rho[0] = np.asarray(cc.value(x)).reshape(p.n, p.n), float(np.clip(cc.value(r), 0, 1))
+            if 2 in V:
+                x, r = V[2]
+                Cc, rho[2] = np.asarray(cc.value(x)).reshape(p.n), float(np.clip(cc.value(r), 0, 1))
+            out = (CA, Cc, rho, np.clip(np.asarray(cc.value(V["U"])), p.u_lo, p.u_hi))
+        self._memo[key] = out
+        return out
+
+    def step_joint(self, CB, rho, U, du: float, db: float, dr: float):
+        """Linearised joint step from ``(C_B, rho, U)``; returns ``(C_A, C_B, C_c, rho, U)`` or None."""
+        p = self.p
+        j = p.J
+        u_norm = np.linalg.norm(U[j], axis=1)
+        vals = {"G": p.H @ (p.theta.center.B + CB),
+                "KB": np.einsum("rp,rq->rpq", p.H, U[j]).reshape(-1, p.n * p.m),
+                "const": -np.einsum("rm,rm->r", p.H @ CB, U[j]),
+                "uB": p.eps[1] * u_norm, "uB_rho0": p.eps[1] * u_norm * float(rho[1]),
+                "rB_eps": float(rho[1] * p.eps[1]), "U0": U, "b0": CB.ravel(), "rho0": float(rho[1]),
+                "du": du, "db": db, "dr": dr}
+        entry, cc = self._prepare("j", vals)
+        if not self._solve(cc):
+            return None
+        C = [np.zeros((p.n, p.n)), np.zeros((p.n, p.m)), np.zeros(p.n)]
+        rho_new = np.ones(3)
+        shapes = [(p.n, p.n), (p.n, p.m), (p.n,)]
+        V = entry["vars"]
+        for k in range(3):
+            if k in V:
+                x, r = V[k]
+                C[k] = np.asarray(cc.value(x)).reshape(shapes[k])
+                rho_new[k] = float(np.clip(cc.value(r), 0.0, 1.0))
+        U_new = np.clip(np.asarray(cc.value(V["U"])), p.u_lo, p.u_hi)
+        return C[0], C[1], C[2], rho_new, U_new
+
+    def polish(self, CA, CB, Cc, rho, U) -> np.ndarray:
+        """:func:`_polish_exit_speed` on the compiled problem (a fresh Clarabel solver, as there)."""
+        from blind_planner.blind.compiled_conic import ClarabelSession
+
+        p = self.p
+        c = p.theta.center
+        Ahat, Bhat, chat = c.A + CA, c.B + CB, c.c + Cc
+        j = p.J
+        vals = {"base": np.einsum("ri,ri->r", p.H, p.W[j] @ Ahat.T + chat), "G": p.H @ Bhat,
+                "rB_eps": float(rho[1] * p.eps[1]),
+                "rad0": rho[0] * p.eps[0] * p.w_norm[j] + rho[2] * p.eps[2]}
+        entry, cc = self._prepare("polish", vals)
+        self.n_solves += 1
+        if not cc.solve(ClarabelSession()):
+            return U
+        U_new = np.clip(np.asarray(cc.value(entry["vars"]["U"])), p.u_lo, p.u_hi)
+        if p.violation(CA, CB, Cc, rho, U_new) > _VERIFY_TOL:
+            return U
+        ex = p.rows.is_exit
+
+        def speed(Ux):
+            return float(np.min(-(p.row_lhs(CA, CB, Cc, rho, Ux)[ex])))
+
+        return U_new if speed(U_new) > speed(U) else U
+
+
+_MISSING = object()
 
 # --------------------------------------------------------------------------------------------------
 # Method 1: SLSQP on the full problem (as in the paper)
@@ -878,9 +1201,14 @@ def select_nominal_model(
         best = (0.0, np.zeros((p.n, p.n)), np.zeros((p.n, p.m)), np.zeros(p.n), np.ones(3), U0)
         msg = "eps = 0: Theta is one model; phase-one inputs"
     elif method == "alternating":
+        solver = _CompiledSolver(p)
+        best, history, n_solves = _solve_alternating(p, U0, max_iter, tol, solver)
+        details.update(objective_history=history, n_convex_solves=n_solves, n_reused=solver.n_reused)
+        msg = f"alternating: {len(history)} rounds, {n_solves} convex solves"
+    elif method == "alternating_reference":
         best, history, n_solves = _solve_alternating(p, U0, max_iter, tol)
         details.update(objective_history=history, n_convex_solves=n_solves)
-        msg = f"alternating: {len(history)} rounds, {n_solves} convex solves"
+        msg = f"alternating_reference: {len(history)} rounds, {n_solves} convex solves"
     else:
         best, n_fail, statuses = _solve_slsqp(p, U0, n_starts, seed, max_iter)
         details.update(n_fail=n_fail, statuses=statuses)
@@ -893,7 +1221,8 @@ def select_nominal_model(
         details["solver_failed"] = True
     obj, CA, CB, Cc, rho, U = best
     if polish:
-        U = _polish_exit_speed(p, CA, CB, Cc, rho, U)
+        U = _CompiledSolver(p).polish(CA, CB, Cc, rho, U) if method == "alternating" else \
+            _polish_exit_speed(p, CA, CB, Cc, rho, U)
     c = theta.center
     model = AffineModel(c.A + CA, c.B + CB, c.c + Cc, c.x_ref)
     certified = ModelSet(model, *(float(r) for r in rho * p.eps))

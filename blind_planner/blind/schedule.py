@@ -25,6 +25,7 @@ as fast as the input bounds allow; ``build_schedule(..., robust=True)`` uses the
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -343,9 +344,85 @@ def _input_bounds(input_box) -> list[tuple[float, float]]:
     return [(float(a), float(c)) for a, c in b]
 
 
+#: Feasibility tolerance (relative to the row scale) of the closed-form centring LPs: a basic
+#: solution is feasible when it violates no input bound by more than this.
+_CENTRING_TOL = 1e-9
+
+
 def _centring_lp(box: Box, exit_facet: int, model: AffineModel, input_box, gain: float):
     """Per vertex: max exit speed s.t. lateral velocity ``= -gain (v_j - centre)`` on every lateral
-    axis, ``u in U``. Returns ``(U (2^n, m), speeds (2^n,))``; speeds are ``-inf`` where infeasible."""
+    axis, ``u in U``. Returns ``(U (2^n, m), speeds (2^n,))``; speeds are ``-inf`` where infeasible.
+
+    All vertices at once by enumerating basic solutions (:class:`_CentringLPs`); the one LP per
+    vertex with HiGHS is kept as :func:`_centring_lp_reference` (they agree to rounding wherever the
+    optimum is unique; tested)."""
+    return _CentringLPs(box, exit_facet, model, input_box).solve(gain)
+
+
+class _CentringLPs:
+    """The centring LPs of every vertex of one (tile, exit facet, model, input box), for any gain.
+
+    ``max n_e^T B u  s.t.  B_lat u = -gain (v_lat - centre_lat) - drift_lat,  lo <= u <= hi``: a bounded
+    LP attains its optimum at a basic solution, where ``q = n - 1`` coordinates solve the equalities
+    and the others sit at a bound. Each candidate is affine in the gain (``a + gain b``), so they are
+    formed once and every gain of the bisection costs a few array operations."""
+
+    def __init__(self, box: Box, exit_facet: int, model: AffineModel, input_box):
+        axis, _ = facet_axis_side(exit_facet)
+        self.n_e = box.normals[exit_facet]
+        lateral = [d for d in range(box.n) if d != axis]
+        self.model = model
+        self.drift = model.drift(box.vertices)   # (nv, n)
+        bounds = np.array(_input_bounds(input_box), dtype=float)
+        lo, hi = bounds[:, 0], bounds[:, 1]
+        self.lo, self.hi = lo, hi
+        self.scale = 1.0 + np.maximum(np.abs(lo), np.abs(hi))
+        self.cost = self.n_e @ model.B
+        E = model.B[lateral]                                      # (q, m)
+        f0 = -self.drift[:, lateral]                              # (nv, q): f = f0 + gain f1
+        f1 = -(box.vertices[:, lateral] - box.center[lateral])
+        q, m = E.shape
+        nv = box.vertices.shape[0]
+        a_list, b_list = [], []
+        for free in itertools.combinations(range(m), q):
+            free = list(free)
+            fixed = [i for i in range(m) if i not in free]
+            Ef = E[:, free]
+            if q and abs(np.linalg.det(Ef)) <= 1e-12 * max(1.0, float(np.prod(np.linalg.norm(Ef, axis=1)))):
+                continue
+            for corner in itertools.product((0, 1), repeat=len(fixed)):
+                a = np.zeros((nv, m))
+                b = np.zeros((nv, m))
+                if fixed:
+                    a[:, fixed] = np.where(np.array(corner, dtype=bool), hi[fixed], lo[fixed])
+                if q:
+                    rhs = f0 - a[:, fixed] @ E[:, fixed].T if fixed else f0
+                    a[:, free] = np.linalg.solve(Ef, rhs.T).T
+                    b[:, free] = np.linalg.solve(Ef, f1.T).T
+                a_list.append(a)
+                b_list.append(b)
+        self.a = np.array(a_list).reshape(-1, nv, m)   # (C, nv, m)
+        self.b = np.array(b_list).reshape(-1, nv, m)
+
+    def solve(self, gain: float):
+        nv, m = self.drift.shape[0], self.lo.size
+        if not self.a.shape[0]:
+            return np.zeros((nv, m)), np.full(nv, -np.inf)
+        u = self.a + float(gain) * self.b                                        # (C, nv, m)
+        tol = _CENTRING_TOL * self.scale
+        feas = np.all((u >= self.lo - tol) & (u <= self.hi + tol), axis=-1)      # (C, nv)
+        u = np.clip(u, self.lo, self.hi)
+        val = np.where(feas, u @ self.cost, -np.inf)
+        best = np.argmax(val, axis=0)                                            # first maximum
+        cols = np.arange(nv)
+        ok = np.isfinite(val[best, cols])
+        U = np.where(ok[:, None], u[best, cols], 0.0)
+        speeds = np.where(ok, (self.drift + U @ self.model.B.T) @ self.n_e, -np.inf)
+        return U, speeds
+
+
+def _centring_lp_reference(box: Box, exit_facet: int, model: AffineModel, input_box, gain: float):
+    """:func:`_centring_lp` with one HiGHS LP per vertex (the implementation before the batch)."""
     axis, side = facet_axis_side(exit_facet)
     n_e = box.normals[exit_facet]
     lateral = [d for d in range(box.n) if d != axis]
@@ -374,6 +451,7 @@ def robust_vertex_inputs(
     max_gain: float = ROBUST_MAX_GAIN,
     speed_fraction: float = ROBUST_SPEED_FRACTION,
     min_speed: float = ROBUST_MIN_SPEED,
+    reference: bool = False,
 ) -> tuple[np.ndarray, float] | tuple[None, float]:
     """Vertex inputs whose nominal closed loop centres on the exit facet's middle (docs/ARCHITECTURE.md §9.6).
 
@@ -388,14 +466,21 @@ def robust_vertex_inputs(
     ``>= max(min_speed, speed_fraction * best speed at gain 0)``. Returns ``(U, gain)``, or
     ``(None, nan)`` when even gain 0 is infeasible (the drift cannot be held laterally at some
     vertex); callers then keep the paper's inputs. ``input_box``: a Box or ``(m, 2)`` bounds.
+    The LPs of all vertices are solved together for each gain (:class:`_CentringLPs`);
+    ``reference=True`` solves them one by one with HiGHS instead (the benchmark's baseline).
     """
-    U0, s0 = _centring_lp(box, exit_facet, model, input_box, 0.0)
+    if reference:   # one HiGHS LP per vertex and gain (the implementation before the batch; benchmarks)
+        def solve(g):
+            return _centring_lp_reference(box, exit_facet, model, input_box, g)
+    else:
+        solve = _CentringLPs(box, exit_facet, model, input_box).solve
+    U0, s0 = solve(0.0)
     if not np.all(np.isfinite(s0)) or np.min(s0) < min_speed:
         return None, float("nan")
     need = max(min_speed, speed_fraction * float(np.min(s0)))
 
     def ok(g):
-        U, s = _centring_lp(box, exit_facet, model, input_box, g)
+        U, s = solve(g)
         return (U, s) if np.all(np.isfinite(s)) and np.min(s) >= need else None
 
     hit = ok(max_gain)

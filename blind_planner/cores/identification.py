@@ -23,6 +23,14 @@ a prior (drift cancelled from the first step); if the robot still leaves the til
 is paused (its samples kept) and resumed when the robot re-enters the tile, and the new tile gets
 its own.
 
+Noisy poses (``identification.noise_model: auto``, docs/ARCHITECTURE.md §4.3): once an identifier
+finds the poses noisy (event ``noise_detected``) every later one starts with the noise-aware position
+fit, with the previous fit's noise estimate to weigh its prior; a fit is accepted when its confidence
+bound allows it and, while the identifier has steps left, not before the bound lets the tile certify
+some exit that its model alone would certify (more samples shrink the bound). The identified tile's
+bound goes to the abstraction builder with the model: the certificates of its facets include it
+(§4.4), and so does the prior of the next identification.
+
 Short dropouts (``control.max_dropout_steps``, :mod:`blind_planner.cores.dead_reckoning`): a missing pose that
 the tracker classes as a dropout is not sight loss. The identifier (and the driving-phase one) is
 kept and the tile unchanged; no refinement, tile change or refit happens on a missing pose; the
@@ -76,6 +84,12 @@ class IdentificationCore:
         self.min_samples = int(ip["min_samples"])
         self.excitation_amplitude = float(ip["excitation_amplitude"])
         self.refit_while_driving = bool(ip["refit_while_driving"])
+        self.noise_model = str(ip["noise_model"])
+        self.max_velocity_error = float(ip["max_velocity_error"])
+        self.max_noisy_steps = int(ip["max_noisy_steps"])
+        #: noisy poses seen by an earlier identifier: later ones start with the position fit (§4.3)
+        self.noise_detected = False
+        self.noise_std: float | None = None     # the last position fit's noise estimate (m)
         self.driving: OnlineIdentifier | None = None      # keeps gathering samples after identification
         self.driving_tile: int | None = None
         self.driving_samples_at_fit = 0
@@ -105,8 +119,26 @@ class IdentificationCore:
         box = self.builder.partition.box(tile)
         self.identifier = OnlineIdentifier(box, self.s.input_box, self.dt, prior=self.builder.prior_for(tile),
                                            excitation_amplitude=CYCLIC_EXCITATION_FRACTION * self.excitation_amplitude,
-                                           min_samples=self.min_samples, max_condition=self.max_condition)
+                                           min_samples=self.min_samples, max_condition=self.max_condition,
+                                           noise_model=self.noise_model, noisy=self.noise_detected,
+                                           noise_std_hint=self.noise_std,
+                                           prior_radii=self.builder.prior_radii_for(tile),
+                                           max_velocity_error=self.max_velocity_error,
+                                           max_noisy_steps=self.max_noisy_steps)
         self.identifier_tile = tile
+
+    def _bound_allows_an_exit(self) -> bool:
+        """False while a noisy fit's bound excludes every exit its model alone would certify and the
+        identifier still has steps left: more samples shrink the bound (docs/ARCHITECTURE.md §4.3)."""
+        res = self.identifier.result()
+        if res.error is None or self.identifier.n_steps >= self.max_noisy_steps:
+            return True
+        tile = self.identifier_tile
+        if tile not in self.builder.partition:
+            return True
+        if np.any(self.builder.certified_exits(tile, res.model, res.error)):
+            return True
+        return not np.any(self.builder.certified_exits(tile, res.model))
 
     def _finish_refit(self, events: list) -> bool:
         """Refit the tile just left with all its samples; True if its model changed."""
@@ -117,7 +149,7 @@ class IdentificationCore:
         res = ident.result()
         if not res.ok or res.n_samples <= self.driving_samples_at_fit:
             return False
-        self.builder.add_identified(tile, res.model)
+        self.builder.add_identified(tile, res.model, res.error)
         events.append({"event": "tile_refit", "tile": tile, "samples": res.n_samples,
                        "residual_rms": res.residual_rms, "condition": res.condition_number})
         return True
@@ -136,12 +168,22 @@ class IdentificationCore:
             self.driving.add(self.last[0], self.last[1], u_prev)
         if self.identifier is not None and self.last is not None and u_prev is not None:
             self.identifier.add(self.last[0], self.last[1], u_prev)
-            if self.identifier.ready():
+            ready = self.identifier.ready() and self._bound_allows_an_exit()
+            if self.identifier.noisy and not self.noise_detected:
+                self.noise_detected = True
+                events.append({"event": "noise_detected", "tile": self.identifier_tile,
+                               "steps": self.identifier.n_steps})
+            if ready:
                 res = self.identifier.result()
-                self.builder.add_identified(self.identifier_tile, res.model)
-                events.append({"event": "tile_identified", "tile": self.identifier_tile,
-                               "samples": res.n_samples, "residual_rms": res.residual_rms,
-                               "condition": res.condition_number})
+                self.builder.add_identified(self.identifier_tile, res.model, res.error)
+                event = {"event": "tile_identified", "tile": self.identifier_tile,
+                         "samples": res.n_samples, "residual_rms": res.residual_rms,
+                         "condition": res.condition_number}
+                if res.error is not None:
+                    self.noise_std = res.error.noise_std
+                    event.update(method=res.method, noise_std=res.error.noise_std, eps_B=res.error.eps_B,
+                                 eps_c=res.error.eps_c)
+                events.append(event)
                 if self.refit_while_driving and self.identifier.prior is not None:
                     self.driving, self.driving_tile = self.identifier, self.identifier_tile
                     self.driving_samples_at_fit = res.n_samples

@@ -18,6 +18,8 @@ from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 
 class StampBuffer:
     """Values keyed by integer-nanosecond stamp; the first value for a stamp wins."""
@@ -89,6 +91,10 @@ class StepJoiner:
     * tick k of every stream in ``ticks`` is in;
     * pose k is in, if tick k of ``observed_from`` says ``observed`` (``observed = false``: pose k
       will never come, so the step goes on without it);
+      With ``pose_in_tick``, pose k is the ``pose`` field of that tick when it has one (the gate's
+      measured pose, forwarded by identification): only the gate decides pose k, and a pose on
+      the topic that differs from it is a *conflict* (counted in :attr:`pose_conflicts`, listed by
+      :meth:`take_conflicts` for the node to log), never used;
     * for each document kind in ``documents`` (``kind -> (tick stream, version field)``) the
       version that tick names is known (version 0 means "none yet" and needs nothing);
     * with ``previous_input``, the input stamped t_{k-1} is in, when ``wait_for_previous``
@@ -108,10 +114,13 @@ class StepJoiner:
 
     #: How many versions of a document older than the newest one are kept (lockstep needs one).
     KEEP_VERSIONS = 2
+    #: Topic poses kept per unprocessed stamp, and processed steps' poses remembered, for conflicts.
+    MAX_TOPIC_POSES = 8
+    RECENT_POSES = 256
 
     def __init__(self, period_ns: int, ticks: Sequence[str], *, observed_from: str | None = None,
                  documents: Mapping[str, tuple[str, str]] | None = None, previous_input: bool = False,
-                 wait_for_previous: bool = True, repeat_size: int = 256) -> None:
+                 wait_for_previous: bool = True, repeat_size: int = 256, pose_in_tick: bool = False) -> None:
         if period_ns <= 0:
             raise ValueError(f"StepJoiner: period_ns must be positive, got {period_ns}")
         if not ticks:
@@ -130,6 +139,12 @@ class StepJoiner:
         self.wait_for_previous = wait_for_previous
         self._previous = StampBuffer()
         self._repeats = RepeatCache(repeat_size)
+        self.pose_in_tick = pose_in_tick
+        self._topic_poses: dict[int, list] = {}
+        self._recent_poses: OrderedDict[int, Any] = OrderedDict()
+        #: Poses on the topic that differed from the gate's pose of their step (with pose_in_tick).
+        self.pose_conflicts = 0
+        self._conflicts: list[tuple[int, Any, Any]] = []
 
     # -- inputs ---------------------------------------------------------------------------------
     def is_processed(self, stamp_ns: int) -> bool:
@@ -148,11 +163,36 @@ class StepJoiner:
         return True
 
     def add_pose(self, stamp_ns: int, x: Any) -> bool:
-        """Buffer pose ``stamp_ns``; False (not kept) when the step is already processed."""
+        """Buffer pose ``stamp_ns``; False (not kept) when the step is already processed.
+
+        With ``pose_in_tick`` a pose for a processed step is checked against the pose that step used.
+        """
         if self.is_processed(stamp_ns):
+            if self.pose_in_tick and stamp_ns in self._recent_poses:
+                self._check_pose(stamp_ns, self._recent_poses[stamp_ns], x)
             return False
+        if self.pose_in_tick:
+            kept = self._topic_poses.setdefault(stamp_ns, [])
+            if len(kept) < self.MAX_TOPIC_POSES:
+                kept.append(x)
+            else:   # a flood for one stamp: more than the gate ever sends
+                self._note_conflict(stamp_ns, None, x)
         self._poses.put(stamp_ns, x)
         return True
+
+    def _note_conflict(self, stamp_ns: int, used: Any, other: Any) -> None:
+        self.pose_conflicts += 1
+        if len(self._conflicts) < 64:
+            self._conflicts.append((stamp_ns, used, other))
+
+    def _check_pose(self, stamp_ns: int, used: Any, other: Any) -> None:
+        if used is None or not _same_pose(used, other):
+            self._note_conflict(stamp_ns, used, other)
+
+    def take_conflicts(self) -> list[tuple[int, Any, Any]]:
+        """Conflicts noted since the last call: ``(stamp, pose used, other pose)``."""
+        out, self._conflicts = self._conflicts, []
+        return out
 
     def add_input(self, stamp_ns: int, u: Any) -> None:
         """Buffer the per-step input read one step later (``cmd_vel``); the first one for a stamp wins."""
@@ -178,7 +218,8 @@ class StepJoiner:
             return None
         ticks = {name: buf.get(stamp) for name, buf in self._ticks.items()}
         observed = bool(ticks[self.observed_from]["observed"])
-        if observed and stamp not in self._poses:
+        tick_pose = ticks[self.observed_from].get("pose") if self.pose_in_tick else None
+        if observed and tick_pose is None and stamp not in self._poses:
             return None
         previous = None
         if self.previous_input:
@@ -193,8 +234,10 @@ class StepJoiner:
         if any(v and v not in self._docs[kind] for kind, v in versions.items()):
             return None
         documents = {kind: self._docs[kind].get(v) for kind, v in versions.items()}
-        return ReadyStep(stamp, ticks, observed, self._poses.get(stamp) if observed else None, versions,
-                         documents, previous)
+        pose = None
+        if observed:
+            pose = _as_pose(tick_pose) if tick_pose is not None else self._poses.get(stamp)
+        return ReadyStep(stamp, ticks, observed, pose, versions, documents, previous)
 
     def ready(self) -> Iterator[ReadyStep]:
         """Yield every step whose inputs are complete, in stamp order.
@@ -211,6 +254,14 @@ class StepJoiner:
         if step.stamp != self.next_stamp:
             raise RuntimeError(f"StepJoiner: finishing step {step.stamp}, expected {self.next_stamp}")
         self._repeats.put(step.stamp, outputs)
+        if self.pose_in_tick:
+            for other in self._topic_poses.pop(step.stamp, []):
+                self._check_pose(step.stamp, step.pose, other)
+            self._recent_poses[step.stamp] = step.pose
+            while len(self._recent_poses) > self.RECENT_POSES:
+                self._recent_poses.popitem(last=False)
+            for k in [k for k in self._topic_poses if k < step.stamp]:
+                del self._topic_poses[k]
         self.next_stamp = step.stamp + self.period_ns
         for buf in (*self._ticks.values(), self._poses):
             buf.prune_before(self.next_stamp)
@@ -227,3 +278,12 @@ class StepJoiner:
         out["pose"] = self._poses.stamps()
         out["previous"] = self._previous.stamps()
         return out
+
+
+def _as_pose(values: Sequence[float]) -> np.ndarray:
+    return np.asarray(values, dtype=float)
+
+
+def _same_pose(a: Any, b: Any) -> bool:
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    return a.shape == b.shape and bool(np.array_equal(a, b))

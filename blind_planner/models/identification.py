@@ -22,11 +22,19 @@ only ``(B, c)`` must come from the data: ``m + 1`` samples with affinely indepen
 in principle. We require one more sample than that (``m + 2``, resp. ``n + m + 2``) so that the
 residual has a degree of freedom and can flag a non-affine tile, plus a bound on the condition
 number of the column-scaled regressor.
+
+Noisy poses (docs/ARCHITECTURE.md §4.3). A position noise ``sigma`` becomes a velocity noise of
+``sqrt(2) sigma / dt`` in the finite differences, so with a few millimetres the residual rule above
+is never met. :func:`identify_affine_positions` fits the same centred model on the positions with the
+model integrated (white noise, so the residuals estimate ``sigma``), with the nearest identified
+tile as a Gaussian prior on ``B`` and ``c``, and reports a confidence bound
+(:class:`IdentificationError`) that the certificates use. :class:`OnlineIdentifier` switches to it
+when the finite-difference residual shows noise (``noise_model="auto"``); without noise nothing changes.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.optimize import lsq_linear
@@ -62,6 +70,37 @@ DEFAULT_CONTROL_PRIOR_WEIGHT = 1e-3
 #: Tikhonov weight toward the anchor input in :func:`drift_cancelling_input`: only breaks ties when
 #: ``B`` is rank deficient.
 ANCHOR_WEIGHT = 1e-9
+
+# Noise-aware identification (docs/ARCHITECTURE.md §4.3): the position fit, its readiness and its inputs.
+#: Identification modes: ``auto`` switches to the position fit once the finite differences show noise;
+#: ``none`` keeps the finite-difference rule only.
+NOISE_MODELS = ("auto", "none")
+#: Confidence factor of :class:`IdentificationError` (the bound is this many RMS errors).
+DEFAULT_ERROR_CONFIDENCE = 2.0
+#: Input deviation (m/s) from the identification's mean input at which readiness evaluates the bound.
+#: Readiness mostly asks for the drift to be pinned down: at centimetres of noise the data shrink the
+#: bound on B only slowly (it stays near the prior's, ~0.2 at 5 cm), so weighting it by the full
+#: deviation of the vertex controls (~1-2 m/s) would hold every identification to its step limit;
+#: the certificates use the full bound at every vertex control anyway (docs/ARCHITECTURE.md §4.4).
+DEFAULT_REFERENCE_INPUT_DEVIATION = 0.5
+#: Readiness of the position fit: its velocity error bound at that deviation (m/s).
+DEFAULT_MAX_VELOCITY_ERROR = 0.15
+#: Largest condition number of the column-scaled position regressor for a finite bound (its columns,
+#: integrated inputs and time, are far more collinear than the finite-difference regressor's).
+POSITION_FIT_MAX_CONDITION = 1e6
+#: Fewest residual degrees of freedom from which a position fit estimates the noise itself.
+MIN_NOISE_DOF = 3
+#: Fewest pose pairs of a position fit (one second at 20 Hz).
+DEFAULT_NOISY_MIN_SAMPLES = 20
+#: After this many steps of one identifier the position fit is accepted with whatever bound it has
+#: (the certificates include it, so this only ends the data collection).
+DEFAULT_MAX_NOISY_STEPS = 200
+#: Excitation of the position fit: the centring target moves to ``x_ref + excursion * d`` with ``d``
+#: cycling through +e_1, +e_2, -e_1, -e_2, ... every ``excursion_steps`` steps. Slow, large moves
+#: (0.5 m peak to peak, 0.4 s each) carry information about B in the positions; the step-by-step
+#: cycle of the finite-difference rule moves the robot by millimetres, below the noise.
+DEFAULT_EXCURSION = 0.25
+DEFAULT_EXCURSION_STEPS = 8
 
 
 # ---------------------------------------------------------------------------------------- samples
@@ -127,6 +166,11 @@ class IdentificationResult:
     ok: bool
     reason: str = ""
     residual_rms_per_output: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    #: ``"finite_difference"`` (:func:`identify_affine`) or ``"positions"`` (:func:`identify_affine_positions`,
+    #: whose ``residual_rms`` is that of the position residuals, in m).
+    method: str = "finite_difference"
+    #: The confidence bound of a position fit (None for finite differences: no noise model).
+    error: IdentificationError | None = None
 
     def to_dict(self) -> dict:
         return {
@@ -136,7 +180,51 @@ class IdentificationResult:
             "n_samples": int(self.n_samples),
             "ok": bool(self.ok),
             "reason": self.reason,
+            "method": self.method,
+            "error": None if self.error is None else self.error.to_dict(),
         }
+
+
+@dataclass(frozen=True)
+class IdentificationError:
+    """Confidence bound on the error of a noise-aware fit (docs/ARCHITECTURE.md §4.3, §4.4).
+
+    For every unit normal ``n`` and input ``u`` (fixed, not chosen after seeing the error), at
+    ``confidence`` standard deviations (about 95 % for the default 2)
+
+        |n^T ((B_true - B) (u - u_ref) + (c0_true - c0))| <= eps_B ||u - u_ref|| + eps_c,
+
+    where ``c0 = c + B u_ref`` is the model's velocity at the tile centre under ``u_ref``, the mean
+    input of the identification (the data pin that velocity down far better than ``B`` and ``c``
+    apart). This is the form in which the vertex conditions use it: each row is one ``n`` at one
+    vertex control, and the worst case over Frobenius balls of radii ``eps_B``, ``eps_c`` is exactly
+    the right-hand side (:func:`blind_planner.reach.facet.robust_facet_reachability`). ``A`` stays the
+    ridge's (the prior's, or zero) as in the finite-difference fit; its error is not part of the bound.
+    ``noise_std`` (m) is the estimated position noise per axis.
+    """
+
+    eps_B: float
+    eps_c: float
+    u_ref: np.ndarray
+    noise_std: float
+    confidence: float = 2.0
+
+    def velocity_bound(self, input_deviation: float) -> float:
+        """``eps_c + eps_B * input_deviation`` (m/s): the bound for inputs that far from ``u_ref``."""
+        return float(self.eps_c + self.eps_B * input_deviation)
+
+    def radii(self) -> tuple[float, float]:
+        """``(eps_B, eps_c')`` about the unshifted model ``B u + c``: ``eps_c' = eps_c + eps_B ||u_ref||``."""
+        return float(self.eps_B), float(self.eps_c + self.eps_B * np.linalg.norm(self.u_ref))
+
+    def to_dict(self) -> dict:
+        return {"eps_B": float(self.eps_B), "eps_c": float(self.eps_c), "u_ref": np.asarray(self.u_ref).tolist(),
+                "noise_std": float(self.noise_std), "confidence": float(self.confidence)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> IdentificationError:
+        return cls(float(d["eps_B"]), float(d["eps_c"]), np.asarray(d["u_ref"], dtype=float),
+                   float(d["noise_std"]), float(d.get("confidence", 2.0)))
 
 
 def _check_samples(X, U, Xdot, x_ref) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -256,6 +344,222 @@ def identify_affine(
     return IdentificationResult(model, rms, cond, N, not reasons, "; ".join(reasons), rms_out)
 
 
+# ---------------------------------------------------------------------------------------- noise-aware fit
+def pose_segments(times, states, inputs, dt: float | None = None, rel_tol: float = DEFAULT_DT_RTOL) -> list[np.ndarray]:
+    """Index runs ``[k0, ..., k1]`` (at least two poses) in which each pose is one period after the previous
+    one, every pose is finite and the inputs between them are finite (the pairing rule of
+    :func:`finite_difference_samples`); a gap (blind, dropped, paused) starts a new run."""
+    t = np.asarray(times, dtype=float).reshape(-1)
+    Xs = np.asarray(states, dtype=float)
+    Us = np.asarray(inputs, dtype=float)
+    N = t.shape[0]
+    if Xs.ndim != 2 or Xs.shape[0] != N or Us.ndim != 2 or Us.shape[0] != N:
+        raise ShapeError(f"pose_segments: states/inputs must have {N} rows, got {Xs.shape} and {Us.shape}")
+    if N < 2:
+        return []
+    dts = np.diff(t)
+    if np.any(~np.isfinite(dts)) or np.any(dts <= 0):
+        raise ValueError("pose_segments: times must be finite and strictly increasing")
+    if dt is None:
+        dt = float(np.median(dts))
+    good = ((np.abs(dts - dt) <= rel_tol * dt) & np.all(np.isfinite(Xs[:-1]), axis=1)
+            & np.all(np.isfinite(Xs[1:]), axis=1) & np.all(np.isfinite(Us[:-1]), axis=1))
+    runs, start = [], None
+    for k, g in enumerate(good):
+        if g and start is None:
+            start = k
+        if not g and start is not None:
+            runs.append(np.arange(start, k + 1))
+            start = None
+    if start is not None:
+        runs.append(np.arange(start, N))
+    return runs
+
+
+def _position_design(times, states, inputs, runs, x_ref):
+    """Rows of the integrated model (see :func:`identify_affine_positions`): ``(Phi, Y, elapsed, inputs used)``."""
+    t = np.asarray(times, dtype=float)
+    X = np.asarray(states, dtype=float)
+    U = np.asarray(inputs, dtype=float)
+    n, m, S = X.shape[1], U.shape[1], len(runs)
+    blocks, ys, els, used = [], [], [], []
+    for i, idx in enumerate(runs):
+        h = np.diff(t[idx])[:, None]
+        L = idx.size
+        onehot = np.zeros((L, S))
+        onehot[:, i] = 1.0
+        sa = np.vstack([np.zeros((1, n)), np.cumsum(h * (X[idx[:-1]] - x_ref), axis=0)])
+        su = np.vstack([np.zeros((1, m)), np.cumsum(h * U[idx[:-1]], axis=0)])
+        st = np.concatenate([[0.0], np.cumsum(h[:, 0])])[:, None]
+        blocks.append(np.hstack([onehot, sa, su, st]))
+        ys.append(X[idx])
+        els.append(st[:, 0])
+        used.append(U[idx[:-1]])
+    return np.vstack(blocks), np.vstack(ys), np.concatenate(els), np.vstack(used)
+
+
+def identify_affine_positions(
+    times,
+    states,
+    inputs,
+    x_ref,
+    prior: AffineModel | None = None,
+    prior_radii: tuple[float, float] | None = None,
+    prior_weight_A: float = DEFAULT_PRIOR_WEIGHT_A,
+    *,
+    dt: float | None = None,
+    rel_tol: float = DEFAULT_DT_RTOL,
+    noise_std: float | None = None,
+    noise_std_hint: float | None = None,
+    confidence: float = DEFAULT_ERROR_CONFIDENCE,
+    min_samples: int = DEFAULT_NOISY_MIN_SAMPLES,
+    max_condition: float = 1e6,
+    max_velocity_error: float = np.inf,
+    reference_input_deviation: float = DEFAULT_REFERENCE_INPUT_DEVIATION,
+) -> IdentificationResult:
+    """Noise-aware centred affine fit on the measured *positions* (paper §III-A; docs/ARCHITECTURE.md §4.3).
+
+    Finite differences turn a position noise ``sigma`` into a velocity noise ``sqrt(2) sigma / dt``
+    (1.4 m/s for 5 cm at 20 Hz) and their errors are correlated, so their residual cannot certify
+    anything. Here the model is integrated instead: inside a run of poses one period apart
+    (:func:`pose_segments`) starting at pose ``k0``,
+
+        x_k = p_run + sum_{j=k0}^{k-1} h_j (A (x_j - x_ref) + B u_j + c) + noise_k,
+
+    with ``h_j`` the period, ``p_run`` the run's (unknown) true first position and the noise white, so
+    ordinary least squares on the positions is the right estimator and its residuals estimate the
+    noise. (``x_j`` in the ``A`` term is the measured pose: its noise only enters through ``A``, which
+    is small and ridge-regularised.) Per output, the unknowns are one ``p`` per run, the row of ``A``,
+    of ``B`` and ``c``:
+
+    * ``A``: ridge toward ``prior.A`` (zero without a prior) with weight ``w_A sum_k tau_k^2``
+      (``tau_k`` the time since the run's start), i.e. as in :func:`identify_affine` the data decide
+      ``A`` only along directions in which the positions spread by more than ``sqrt(w_A)``.
+    * ``B``, ``c``: unregularised without ``prior_radii``; with ``prior_radii = (eps_B, eps_c)`` (the
+      prior's error bound in the sense of :class:`IdentificationError`, unshifted: paper eq.
+      dynamicsBounds plus the prior's own error), a Gaussian prior about ``prior`` whose
+      ``confidence``-sigma row bound is that radius (per-entry standard deviation
+      ``eps / confidence``), so an uninformative data set reproduces the prior's radius and the data
+      can only shrink it.
+    * noise: ``sigma_i`` per output from the residuals of the fit without the ``B``/``c`` prior,
+      ``sqrt(RSS_i / (N - tr H))`` (``H`` the hat matrix, ridge included), or ``noise_std`` when given.
+      With fewer than :data:`MIN_NOISE_DOF` residual degrees of freedom the prior is weighted with
+      ``noise_std_hint`` (e.g. the noise estimated in an earlier tile) instead, and the bound is infinite
+      until the data can estimate the noise themselves.
+    * bound (:class:`IdentificationError`): under the posterior covariance ``Cov_i = sigma_i^2
+      (M^T M + D_i)^-1`` of output ``i`` (``M``: data and ridge rows, ``D_i`` the prior's precision
+      rows), ``eps_B = confidence max_i sqrt(lambda_max(Cov_i[B, B]))`` and ``eps_c = confidence max_i
+      sqrt(Var_i(c + B u_ref))``: the standard deviation of row ``i`` of the velocity error at an input
+      ``u`` is at most ``(eps_B ||u - u_ref|| + eps_c) / confidence``. With a prior this is a credible
+      bound of a Gaussian stand-in for the ball, not a worst case over it: it covers the truth as
+      claimed when the prior's error is spread like its stand-in (tested: >= 90 % of 50 trials with
+      prior errors drawn inside their radii).
+
+    ``ok`` requires at least ``min_samples`` pose pairs, a column-scaled condition number
+    ``<= max_condition`` and ``eps_c + eps_B * reference_input_deviation <= max_velocity_error``.
+    ``n_samples`` counts the pose pairs; ``residual_rms`` is the RMS position residual (m).
+    """
+    t = np.asarray(times, dtype=float).reshape(-1)
+    X = np.asarray(states, dtype=float)
+    U = np.asarray(inputs, dtype=float)
+    if X.ndim != 2 or U.ndim != 2 or X.shape[0] != t.size or U.shape[0] != t.size:
+        raise ShapeError(f"identify_affine_positions: need states (N, n), inputs (N, m) with N = {t.size}, "
+                         f"got {X.shape} and {U.shape}")
+    n, m = X.shape[1], U.shape[1]
+    x_ref = np.asarray(x_ref, dtype=float).reshape(-1)
+    if x_ref.shape != (n,):
+        raise ShapeError(f"identify_affine_positions: x_ref must have shape ({n},), got {x_ref.shape}")
+    if prior is not None and (prior.n != n or prior.m != m):
+        raise ShapeError(f"identify_affine_positions: prior has (n, m) = ({prior.n}, {prior.m}), data ({n}, {m})")
+    if prior_weight_A < 0:
+        raise ValueError(f"identify_affine_positions: prior_weight_A must be >= 0, got {prior_weight_A}")
+    prior = prior.recentered(x_ref) if prior is not None else None
+    A0 = prior.A if prior is not None else np.zeros((n, n))
+    runs = pose_segments(t, X, U, dt, rel_tol)
+    K = int(sum(r.size - 1 for r in runs))
+    if K == 0:
+        model = prior if prior is not None else AffineModel(A0, np.zeros((n, m)), np.zeros(n), x_ref)
+        return IdentificationResult(model, float("nan"), float("inf"), 0, False, "no samples",
+                                    np.full(n, np.nan), "positions", None)
+    Phi, Y, elapsed, used = _position_design(t, X, U, runs, x_ref)
+    S = len(runs)
+    p = S + n + m + 1
+    iA, iB, ic = slice(S, S + n), slice(S + n, S + n + m), S + n + m
+    ridge = np.zeros((n, p))
+    ridge[:, iA] = np.sqrt(prior_weight_A * float(np.sum(elapsed**2))) * np.eye(n)
+    use_prior = prior is not None and prior_radii is not None
+    if use_prior:
+        eps_B0, eps_c0 = (max(float(r), 1e-12) for r in prior_radii)
+        s_B = eps_B0 / confidence
+        s_c = eps_c0 / confidence
+
+    # Data-only fit (data and ridge rows), shared by the outputs; column-scaled for conditioning.
+    M = np.vstack([Phi, ridge])
+    col = np.linalg.norm(M, axis=0)
+    col[col == 0] = 1.0
+    Ms = M / col
+    sv = np.linalg.svd(Ms, compute_uv=False)
+    cond = float(sv[0] / sv[-1]) if sv.size == p and sv[-1] > 0 else float("inf")
+    rhs = np.vstack([Y, (ridge[:, iA] @ A0.T)])
+    theta_d = (np.linalg.lstsq(Ms, rhs, rcond=None)[0] / col[:, None]).T          # (n, p)
+    identifiable = cond <= max_condition
+    G0 = np.linalg.pinv(Ms.T @ Ms) / np.outer(col, col)                          # (M^T M)^-1
+    r0 = Y - Phi @ theta_d.T
+    dof = Phi.shape[0] - float(np.sum(G0 * (Phi.T @ Phi)))                         # N - tr(hat)
+    if noise_std is not None:
+        sig = np.full(n, float(noise_std))
+    elif dof >= MIN_NOISE_DOF:
+        sig = np.sqrt(np.sum(r0 * r0, axis=0) / dof)
+    else:
+        sig = np.full(n, np.nan)
+    # Posterior per output: data and ridge rows plus, with a prior, Gaussian rows on B and c weighted by
+    # sigma_i / s (normal equations; p is small). Its covariance is sigma_i^2 (M^T M + D_i)^-1.
+    NtN, NtY = M.T @ M, M.T @ rhs
+    theta = theta_d.copy()
+    covs = []
+    for i in range(n):
+        w_sigma = sig[i] if np.isfinite(sig[i]) else noise_std_hint
+        D = np.zeros(p)
+        t0 = np.zeros(p)
+        if use_prior and w_sigma is not None and np.isfinite(w_sigma) and w_sigma > 0:
+            D[iB] = (w_sigma / s_B) ** 2
+            D[ic] = (w_sigma / s_c) ** 2
+            t0[iB], t0[ic] = prior.B[i], prior.c[i]
+        H = NtN + np.diag(D)
+        sc = np.sqrt(np.diag(H))
+        sc[sc == 0] = 1.0
+        Hs = H / np.outer(sc, sc)
+        if np.any(D > 0):
+            theta[i] = np.linalg.lstsq(Hs, (NtY[:, i] + D * t0) / sc, rcond=None)[0] / sc
+        covs.append(sig[i] ** 2 * np.linalg.pinv(Hs) / np.outer(sc, sc))
+    r = Y - Phi @ theta.T
+    rss = np.sum(r * r, axis=0)
+    model = AffineModel(theta[:, iA], theta[:, iB], theta[:, ic], x_ref)
+    u_ref = used.mean(axis=0)
+    g = np.zeros(p)
+    g[ic] = 1.0
+    g[iB] = u_ref
+    if (identifiable or use_prior) and np.all(np.isfinite(sig)):
+        # Per velocity row i: std of e_i^T (dB du + dc0) <= sqrt(lmax(Cov_i[B, B])) ||du|| + sqrt(g^T Cov_i g).
+        eps_B = confidence * max(float(np.sqrt(max(np.linalg.eigvalsh(C[iB, iB])[-1], 0.0))) for C in covs)
+        eps_c = confidence * max(float(np.sqrt(max(g @ C @ g, 0.0))) for C in covs)
+    else:   # too few samples to estimate the noise, or B and c not identifiable without a prior
+        eps_B = eps_c = np.inf
+    noise = float(np.sqrt(np.mean(sig**2)))
+    error = IdentificationError(float(eps_B), float(eps_c), u_ref, noise, confidence)
+    bound = error.velocity_bound(reference_input_deviation)
+    reasons = []
+    if K < min_samples:
+        reasons.append(f"too few samples: {K} < {min_samples}")
+    if not cond <= max_condition:
+        reasons.append(f"ill-conditioned regressor: condition number {cond:.3g} > {max_condition:.3g}")
+    if not bound <= max_velocity_error:
+        reasons.append(f"velocity error bound {bound:.3g} m/s > {max_velocity_error:.3g} m/s")
+    rms_out = np.sqrt(rss / Phi.shape[0])
+    rms = float(np.sqrt(np.sum(rss) / Phi.shape[0]))
+    return IdentificationResult(model, rms, cond, K, not reasons, "; ".join(reasons), rms_out, "positions", error)
+
+
 # ---------------------------------------------------------------------------------------- inputs
 def _reflect_into(base: np.ndarray, delta: np.ndarray, box: Box) -> np.ndarray:
     """``base + delta``; a component that leaves the box is mirrored (``base - delta``), then clipped."""
@@ -363,6 +667,18 @@ class OnlineIdentifier:
     (default ``2 (m + 1)``: the ``m + 1`` probe samples plus as many at the centring input), condition
     number ``<= max_condition`` and residual ``<= max_residual``.
 
+    Noise (``noise_model="auto"``, docs/ARCHITECTURE.md §4.3): when the finite-difference fit has
+    ``min_samples`` samples and a good condition number but a residual above ``max_residual``, the
+    poses are noisy (a residual of 0.05 m/s is a position noise of about 1 mm at 20 Hz) and the
+    identifier switches, for good, to the *position fit* (:func:`identify_affine_positions`, with the
+    prior's radii ``prior_radii``): it gives the control model, its excitation becomes slow
+    excursions of the centring target (``excursion`` m, held ``excursion_steps`` steps each) and
+    readiness is its bound ``eps_c + eps_B * reference_input_deviation <= max_velocity_error`` with at
+    least ``noisy_min_samples`` pose pairs; after ``max_noisy_steps`` steps the fit is accepted with
+    whatever bound it has. ``noisy=True`` starts in that mode (noise already seen in another tile), with
+    ``noise_std_hint`` (m) weighting the prior until the tile's own data estimate the noise.
+    Without noise the finite-difference rule is ready first and nothing changes.
+
     Limit without a prior: ``(B, c)`` needs ``m + 1`` samples with affinely independent inputs, so
     during the first ``m + 1`` steps the effect of some input direction is still unknown, and its
     sign cannot be known (``B`` and ``B`` with that column negated explain the same data): no choice
@@ -390,9 +706,22 @@ class OnlineIdentifier:
         max_centering_speed: float = DEFAULT_MAX_CENTERING_SPEED,
         control_prior_weight: float = DEFAULT_CONTROL_PRIOR_WEIGHT,
         dt_rel_tol: float = DEFAULT_DT_RTOL,
+        noise_model: str = "auto",
+        noisy: bool = False,
+        noise_std_hint: float | None = None,
+        prior_radii: tuple[float, float] | None = None,
+        max_velocity_error: float = DEFAULT_MAX_VELOCITY_ERROR,
+        reference_input_deviation: float = DEFAULT_REFERENCE_INPUT_DEVIATION,
+        confidence: float = DEFAULT_ERROR_CONFIDENCE,
+        noisy_min_samples: int = DEFAULT_NOISY_MIN_SAMPLES,
+        max_noisy_steps: int = DEFAULT_MAX_NOISY_STEPS,
+        excursion: float = DEFAULT_EXCURSION,
+        excursion_steps: int = DEFAULT_EXCURSION_STEPS,
     ):
         if not dt > 0:
             raise ValueError(f"OnlineIdentifier: dt must be > 0, got {dt}")
+        if noise_model not in NOISE_MODELS:
+            raise ValueError(f"OnlineIdentifier: noise_model must be one of {NOISE_MODELS}, got {noise_model!r}")
         self.tile = tile
         self.input_box = input_box
         self.dt = float(dt)
@@ -412,6 +741,19 @@ class OnlineIdentifier:
         self.max_centering_speed = max_centering_speed
         self.control_prior_weight = control_prior_weight
         self.dt_rel_tol = dt_rel_tol
+        self.noise_model = noise_model
+        self.noisy = bool(noisy) and noise_model == "auto"
+        self.prior_radii = prior_radii
+        self.noise_std_hint = noise_std_hint
+        self.max_velocity_error = float(max_velocity_error)
+        self.reference_input_deviation = float(reference_input_deviation)
+        self.confidence = float(confidence)
+        self.noisy_min_samples = int(noisy_min_samples)
+        self.max_noisy_steps = int(max_noisy_steps)
+        self.excursion = float(excursion)
+        self.excursion_steps = max(1, int(excursion_steps))
+        self._noisy_since = 0          # step at which the position fit took over
+        self._fit_cache: tuple | None = None
         self._t: list[float] = []
         self._x: list[np.ndarray] = []
         self._u: list[np.ndarray] = []
@@ -459,21 +801,70 @@ class OnlineIdentifier:
 
     # ------------------------------------------------------------------ fit
     def result(self) -> IdentificationResult:
-        """The identification fit on every sample so far (cached until new data arrive)."""
+        """The identification fit on every sample so far (cached until new data arrive).
+
+        The finite-difference fit until noise is detected (class docstring), then the position fit.
+        """
         if self._result is None or self._result_len != len(self._t):
-            X, U, Xdot = self.samples()
-            self._result = identify_affine(
-                X, U, Xdot, self.x_ref, self.prior, self.prior_weight_A,
-                min_samples=self.min_samples, max_condition=self.max_condition, max_residual=self.max_residual,
-            )
+            res = None
+            if not self.noisy:
+                X, U, Xdot = self.samples()
+                res = identify_affine(
+                    X, U, Xdot, self.x_ref, self.prior, self.prior_weight_A,
+                    min_samples=self.min_samples, max_condition=self.max_condition, max_residual=self.max_residual,
+                )
+                if (self.noise_model == "auto" and not res.ok and res.n_samples >= self.min_samples
+                        and res.condition_number <= self.max_condition and not res.residual_rms <= self.max_residual):
+                    self.noisy = True
+                    self._noisy_since = len(self._t)
+            if self.noisy:
+                res = self._position_fit()
+                if (not res.ok and len(self._t) - self._noisy_since >= self.max_noisy_steps
+                        and res.n_samples >= self.noisy_min_samples and np.isfinite(res.error.eps_c)):
+                    # Step limit: accept the fit with the bound it has (the certificates include it).
+                    res = replace(res, ok=True, reason="")
+            self._result = res
             self._result_len = len(self._t)
         return self._result
+
+    def _arrays(self, pending=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        t, x, u = list(self._t), list(self._x), list(self._u)
+        if pending is not None and t:
+            t.append(pending[0])
+            x.append(pending[1])
+            u.append(np.full(self.m, np.nan))
+        return (np.array(t, dtype=float), np.array(x, dtype=float).reshape(-1, self.n),
+                np.array(u, dtype=float).reshape(-1, self.m))
+
+    def _position_fit(self, pending=None) -> IdentificationResult:
+        """:func:`identify_affine_positions` on the poses so far (plus ``pending``), cached by the poses used:
+        the last input never enters the design, so the control model's fit with the pending pose is the
+        next step's result."""
+        t, x, u = self._arrays(pending)
+        key = (t.size, t[-1] if t.size else None, x[-1].tobytes() if t.size else b"")
+        if self._fit_cache is not None and self._fit_cache[0] == key:
+            return self._fit_cache[1]
+        res = identify_affine_positions(
+            t, x, u, self.x_ref, self.prior, self.prior_radii if self.prior is not None else None,
+            self.prior_weight_A, dt=self.dt, rel_tol=self.dt_rel_tol, confidence=self.confidence,
+            noise_std_hint=self.noise_std_hint, min_samples=self.noisy_min_samples,
+            max_condition=POSITION_FIT_MAX_CONDITION, max_velocity_error=self.max_velocity_error,
+            reference_input_deviation=self.reference_input_deviation)
+        self._fit_cache = (key, res)
+        return res
 
     def ready(self) -> bool:
         """True when the fit has enough samples, a small condition number and a small residual."""
         return self.result().ok
 
     def _control_model(self, pending=None) -> AffineModel | None:
+        if self.noisy:
+            res = self._position_fit(pending)
+            if res.n_samples == 0:
+                return self.prior
+            if self.prior is not None and self.noise_std_hint is None and not np.isfinite(res.error.noise_std):
+                return self.prior     # too few samples to weigh the prior against: keep the neighbour's model
+            return res.model
         X, U, Xdot = self.samples(pending)
         if X.shape[0] == 0:
             return self.prior
@@ -516,6 +907,8 @@ class OnlineIdentifier:
         Call before :meth:`add` for the same step; ``t`` defaults to one period after the last
         :meth:`add`. The pose completes the previous step's sample for the control model.
         """
+        if self.noisy and x is not None and (self.prior is not None or len(self._t) > self.m):
+            return self._excursion_input(x, t)
         self._base = self.base_input(x, t)
         k = len(self._t)
         if k == 0:
@@ -526,3 +919,25 @@ class OnlineIdentifier:
         else:
             delta = excitation_offsets(self.m, k - self.m, self.excitation_amplitude)[-1]
         return _reflect_into(self._base, delta, self.input_box)
+
+    def excursion_target(self, k: int | None = None) -> np.ndarray:
+        """Centring target of the noise-aware excitation at step ``k`` (default: the coming step)."""
+        k = len(self._t) if k is None else int(k)
+        phase = ((k - self._noisy_since) // self.excursion_steps) % (2 * self.n)
+        d = np.zeros(self.n)
+        d[phase % self.n] = 1.0 if phase < self.n else -1.0
+        return self.x_ref + self.excursion * d
+
+    def _excursion_input(self, x, t) -> np.ndarray:
+        """Noise-aware input: the centring law toward :meth:`excursion_target` under the position fit."""
+        x = np.asarray(x, dtype=float).reshape(-1)
+        pending = (self._t[-1] + self.dt if t is None else float(t), x) if self._t else None
+        model = self._control_model(pending)
+        if model is None:
+            return self._base.copy()
+        v = self.centering_gain * (self.excursion_target() - x)
+        s = float(np.linalg.norm(v))
+        if s > self.max_centering_speed:
+            v *= self.max_centering_speed / s
+        self._base = drift_cancelling_input(model, x, self.input_box, v, anchor=self._base)
+        return self._base.copy()

@@ -29,6 +29,12 @@ STEP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200, reliability=Re
 #: Latched documents (abstraction, policy, plan, markers): late joiners get the latest one.
 LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
+#: Publishing the versioned documents (abstraction, policy): latched too, but the writer keeps the
+#: last 64 versions for reliable retransmission, so a subscriber that lags (the run monitor is not in
+#: the lockstep chain) still receives every version for views.jsonl and the bag. Subscribers use
+#: LATCHED_QOS (compatible: history depth is not a matched policy).
+DOCUMENT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=64, reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
 #: Subscribing status (volatile: matches every publisher; ours publish with RECORD_QOS).
 STATUS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.VOLATILE)

@@ -32,6 +32,7 @@ class Controller(StepNode, Node):
         self.core = ControllerCore(self.scenario)
         # step k: both ticks k, pose k if observed, and the abstraction and policy versions they name
         self.joiner = StepJoiner(self.dt_ns, ("identification", "planner"), observed_from="identification",
+                                 pose_in_tick=True,
                                  documents={"abstraction": ("identification", "abstraction_version"),
                                             "policy": ("planner", "policy_version")})
         self.cmd_pub = self.create_publisher(TwistStamped, CMD_VEL, STEP_QOS)

@@ -16,7 +16,7 @@ from std_msgs.msg import String
 
 from blind_planner.cores.identification import STATUS_EVENTS, IdentificationCore
 from blind_planner.cores.lockstep import StepJoiner
-from blind_planner.nodes.common import LATCHED_QOS, STEP_QOS, run_node, subscribe_goal
+from blind_planner.nodes.common import DOCUMENT_QOS, STEP_QOS, run_node, subscribe_goal
 from blind_planner.nodes.lockstep import StepNode
 from blind_planner.topics import ABSTRACTION, CMD_VEL, GATE_TICK, GOAL_POSE, IDENTIFICATION_TICK, POSE
 from msg_adapters import encode_identification_tick, encode_json, pose_to_state, twist_to_input
@@ -34,8 +34,9 @@ class Identification(StepNode, Node):
         self.lockstep = bool(self.get_parameter("lockstep").value)
         self.core = IdentificationCore(self.scenario)
         # step k: gate tick k, pose k if observed, and cmd_vel k-1 (waited for in lockstep only)
-        self.joiner = StepJoiner(self.dt_ns, ("gate",), previous_input=True, wait_for_previous=self.lockstep)
-        self.abstraction_pub = self.create_publisher(String, ABSTRACTION, LATCHED_QOS)
+        self.joiner = StepJoiner(self.dt_ns, ("gate",), previous_input=True, wait_for_previous=self.lockstep,
+                                 pose_in_tick=True)
+        self.abstraction_pub = self.create_publisher(String, ABSTRACTION, DOCUMENT_QOS)
         self.tick_pub = self.create_publisher(String, IDENTIFICATION_TICK, STEP_QOS)
         self.create_subscription(String, GATE_TICK, self._on_tick, STEP_QOS)
         self.create_subscription(PoseStamped, POSE, self.on_pose, STEP_QOS)
@@ -66,7 +67,7 @@ class Identification(StepNode, Node):
         try:
             u, stamp = twist_to_input(msg, self.m, topic=CMD_VEL)
         except MessageError as exc:
-            self.get_logger().error(f"dropped a bad command: {exc}")
+            self.reject(CMD_VEL, "a bad command", exc)
             return
         self.joiner.add_input(stamp, u)
         self._advance()
@@ -79,7 +80,8 @@ class Identification(StepNode, Node):
             if out.abstraction is not None:
                 self.abstraction_pub.publish(encode_json("blind_planner/abstraction", out.abstraction.to_dict()))
             version = self.core.abstraction.version if self.core.abstraction is not None else 0
-            tick = encode_identification_tick(NODE_NAME, stamp, observed, version, out.excitation_u, out.tile)
+            tick = encode_identification_tick(NODE_NAME, stamp, observed, version, out.excitation_u, out.tile,
+                                              step.pose)
             self.tick_pub.publish(tick)
             for e in out.events:
                 if e.get("event") in STATUS_EVENTS:

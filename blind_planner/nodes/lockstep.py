@@ -7,7 +7,17 @@ the node's joiner and publishes.
 
 from __future__ import annotations
 
+import collections
+import time
+
 from blind_planner.cores.lockstep import StepJoiner
+
+#: The first LOG_FIRST rejections per topic are logged in full, later ones at most once per
+#: LOG_THROTTLE_S per topic (with the running count), so a flood cannot flood the log.
+LOG_FIRST = 10
+LOG_THROTTLE_S = 2.0
+#: Rejection / pose-conflict counters go out on status at most this often (and at the next check).
+COUNTERS_PERIOD_S = 1.0
 
 
 class StepNode:
@@ -31,6 +41,39 @@ class StepNode:
         self.dt_ns = self.scenario.period_ns
         self.n, self.m = self.scenario.n, self.scenario.m
         self.status_pub = self.create_publisher(String, STATUS, RECORD_QOS)
+        #: Messages dropped as invalid, per topic (reported on status, summed into metrics.json).
+        self.rejections: collections.Counter = collections.Counter()
+        self._rejection_logged: dict[str, float] = {}
+        self._counters_reported: tuple = ((), 0)
+        self._counters_wall = -float("inf")
+        self.create_timer(COUNTERS_PERIOD_S, self._report_counters)
+
+    def reject(self, topic: str, what: str, exc: Exception) -> None:
+        """Count and log (throttled per topic) a message dropped as invalid."""
+        self.rejections[topic] += 1
+        count, now = self.rejections[topic], time.monotonic()
+        if count <= LOG_FIRST or now - self._rejection_logged.get(topic, -float("inf")) >= LOG_THROTTLE_S:
+            self._rejection_logged[topic] = now
+            more = "" if count <= LOG_FIRST else f" (log throttled: {count} dropped on {topic} so far)"
+            self.get_logger().error(f"dropped {what}: {exc}{more}")
+        self._report_counters(soon=True)
+
+    def _report_counters(self, soon: bool = False) -> None:
+        """Publish the rejection and pose-conflict counts when they changed (at most every
+        COUNTERS_PERIOD_S when called for a new rejection; the timer sends what is left)."""
+        for stamp, used, other in self.joiner.take_conflicts() if hasattr(self, "joiner") else ():
+            self.get_logger().error(f"pose conflict at stamp {stamp} ns: the gate's pose is "
+                                    f"{None if used is None else list(map(float, used))}, another publisher "
+                                    f"sent {list(map(float, other))} (ignored; a second publisher on pose?) "
+                                    f"[{self.joiner.pose_conflicts} conflicts so far]",
+                                    throttle_duration_sec=LOG_THROTTLE_S)
+        conflicts = self.joiner.pose_conflicts if hasattr(self, "joiner") else 0
+        counters = (tuple(sorted(self.rejections.items())), conflicts)
+        now = time.monotonic()
+        if counters == self._counters_reported or (soon and now - self._counters_wall < COUNTERS_PERIOD_S):
+            return
+        self._counters_reported, self._counters_wall = counters, now
+        self.publish_status("warn", event="counters", rejected=dict(self.rejections), pose_conflicts=conflicts)
 
     def decode(self, msg, schema: str, topic: str) -> dict | None:
         """Decode a JSON document; log and drop it (None) when it is invalid."""
@@ -40,7 +83,7 @@ class StepNode:
         try:
             return decode_json(msg, schema, topic)
         except MessageError as exc:
-            self.get_logger().error(f"dropped a bad message: {exc}")
+            self.reject(topic, "a bad message", exc)
             return None
 
     def decode_tick(self, msg, topic: str, required: tuple = ()) -> dict | None:
@@ -50,9 +93,9 @@ class StepNode:
         from msg_adapters.errors import MessageError
 
         try:
-            return decode_tick(msg, topic, required, self.m)
+            return decode_tick(msg, topic, required, self.m, self.n)
         except MessageError as exc:
-            self.get_logger().error(f"dropped a bad tick: {exc}")
+            self.reject(topic, "a bad tick", exc)
             return None
 
     def publish_status(self, level: str, **fields) -> None:
@@ -69,10 +112,13 @@ class StepNode:
         try:
             x, stamp = pose_to_state(msg, self.n, topic=POSE)
         except MessageError as exc:
-            self.get_logger().error(f"dropped a bad pose: {exc}")
+            self.reject(POSE, "a bad pose", exc)
             return
+        before = self.joiner.pose_conflicts
         if self.joiner.add_pose(stamp, x):
             self._advance()
+        if self.joiner.pose_conflicts != before:
+            self._report_counters(soon=True)
 
     def decode_versioned(self, msg, schema: str, topic: str, cls, kind: str) -> bool:
         """Decode a latched, versioned document into ``cls`` and give it to the joiner as ``kind``.
@@ -88,7 +134,7 @@ class StepNode:
         try:
             doc = decode_document(cls, d, topic)
         except MessageError as exc:
-            self.get_logger().error(f"dropped a malformed {schema}: {exc}")
+            self.reject(topic, f"a malformed {schema}", exc)
             return False
         self.joiner.add_document(kind, doc.version, doc)
         return True

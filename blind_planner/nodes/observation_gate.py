@@ -89,12 +89,13 @@ class ObservationGate(Node):
                 self.get_logger().warning(f"ground-truth stamp {stamp} ns is older than the last one "
                                           f"({self._last_stamp} ns) and not cached: processing it anyway")
             decision = self.core.filter(x)
-            out = None
+            out, published = None, None
             if decision.observed:
-                out = msg
+                out, published = msg, x
                 if self.core.noise_std > 0:
-                    out = with_position(msg, decision.x_out[: self.n])
-            tick = encode_gate_tick(NODE_NAME, stamp, decision.observed, decision.dropped)
+                    published = decision.x_out[: self.n]
+                    out = with_position(msg, published)
+            tick = encode_gate_tick(NODE_NAME, stamp, decision.observed, decision.dropped, published)
             cached = (out, tick)
             self._cache[stamp] = cached
             while len(self._cache) > REPEAT_CACHE:

@@ -24,7 +24,7 @@ from visualization_msgs.msg import MarkerArray
 
 from blind_planner.cores.lockstep import StepJoiner
 from blind_planner.cores.planner import PlannerCore, status_level
-from blind_planner.nodes.common import LATCHED_QOS, STEP_QOS, run_node, subscribe_goal
+from blind_planner.nodes.common import DOCUMENT_QOS, LATCHED_QOS, STEP_QOS, run_node, subscribe_goal
 from blind_planner.nodes.lockstep import StepNode
 from blind_planner.topics import ABSTRACTION, GOAL_POSE, IDENTIFICATION_TICK, MARKERS, PLAN, PLANNER_TICK, POLICY, POSE
 from msg_adapters import encode_json, encode_planner_tick, pose_to_state, route_to_path
@@ -42,10 +42,10 @@ class SspPlanner(StepNode, Node):
         lam = float(self.get_parameter("lambda").value)
         self.core = PlannerCore(self.scenario, lam=lam)
         # step k: identification tick k, pose k if observed, and the abstraction version it names
-        self.joiner = StepJoiner(self.dt_ns, ("identification",),
+        self.joiner = StepJoiner(self.dt_ns, ("identification",), pose_in_tick=True,
                                  documents={"abstraction": ("identification", "abstraction_version")})
         self.last_used_abstraction = 0
-        self.policy_pub = self.create_publisher(String, POLICY, LATCHED_QOS)
+        self.policy_pub = self.create_publisher(String, POLICY, DOCUMENT_QOS)
         self.plan_pub = self.create_publisher(Path, PLAN, LATCHED_QOS)
         self.marker_pub = self.create_publisher(MarkerArray, MARKERS, LATCHED_QOS)
         self.tick_pub = self.create_publisher(String, PLANNER_TICK, STEP_QOS)

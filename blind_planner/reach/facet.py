@@ -297,31 +297,54 @@ def input_cells(input_box: Box, bound: str = "l2", cells_per_axis: int = DEFAULT
         raise ValueError(f"input_cells: cells_per_axis must be >= 1, got {cells_per_axis}")
     K = cells_per_axis
     step = (hi - lo) / K
-    bits = vertex_bits(m)
     Hs, gs, ws, as_ = [], [], [], []
     for idx in itertools.product(range(K), repeat=m):
         clo = lo + np.array(idx) * step
-        chi = clo + step
-        corners = np.where(bits == 1, chi, clo)  # (2^m, m)
-        for perm in kuhn_permutations(m):
-            verts = corners[list(kuhn_simplex_vertices(m, perm))]  # (m+1, m)
-            # H-representation: y_p0 <= 1, y_p(k+1) <= y_pk, y_p(m-1) >= 0 in cell coordinates y.
-            H = np.zeros((m + 1, m))
-            g = np.zeros(m + 1)
-            H[0, perm[0]] = 1.0
-            g[0] = chi[perm[0]]
-            for r in range(m - 1):
-                a_, b_ = perm[r + 1], perm[r]
-                H[r + 1, a_] = 1.0 / step[a_]
-                H[r + 1, b_] = -1.0 / step[b_]
-                g[r + 1] = clo[a_] / step[a_] - clo[b_] / step[b_]
-            H[m, perm[-1]] = -1.0
-            g[m] = -clo[perm[-1]]
-            wa = np.linalg.solve(np.hstack([verts, np.ones((m + 1, 1))]), np.linalg.norm(verts, axis=1))
-            Hs.append(H)
-            gs.append(g)
-            ws.append(wa[:m])
-            as_.append(wa[m])
+        _kuhn_l2_cells(clo, clo + step, step, Hs, gs, ws, as_)
+    return InputCells(np.stack(Hs), np.stack(gs), np.stack(ws), np.array(as_))
+
+
+def _kuhn_l2_cells(clo, chi, step, Hs, gs, ws, as_) -> None:
+    """Append the Kuhn simplices of the cell ``[clo, chi]`` (sides ``step``) with the affine interpolant of
+    ``||u||_2`` at their vertices (see :func:`input_cells`)."""
+    m = clo.shape[0]
+    corners = np.where(vertex_bits(m) == 1, chi, clo)  # (2^m, m)
+    for perm in kuhn_permutations(m):
+        verts = corners[list(kuhn_simplex_vertices(m, perm))]  # (m+1, m)
+        # H-representation: y_p0 <= 1, y_p(k+1) <= y_pk, y_p(m-1) >= 0 in cell coordinates y.
+        H = np.zeros((m + 1, m))
+        g = np.zeros(m + 1)
+        H[0, perm[0]] = 1.0
+        g[0] = chi[perm[0]]
+        for r in range(m - 1):
+            a_, b_ = perm[r + 1], perm[r]
+            H[r + 1, a_] = 1.0 / step[a_]
+            H[r + 1, b_] = -1.0 / step[b_]
+            g[r + 1] = clo[a_] / step[a_] - clo[b_] / step[b_]
+        H[m, perm[-1]] = -1.0
+        g[m] = -clo[perm[-1]]
+        wa = np.linalg.solve(np.hstack([verts, np.ones((m + 1, 1))]), np.linalg.norm(verts, axis=1))
+        Hs.append(H)
+        gs.append(g)
+        ws.append(wa[:m])
+        as_.append(wa[m])
+
+
+def input_cells_about_origin(input_box: Box) -> InputCells:
+    """``bound="l2"`` cells of an input box split at the origin along every axis that crosses it.
+
+    For an input box that is not symmetric (e.g. shifted so that the origin is the input a model was
+    identified at, docs/ARCHITECTURE.md §4.4), the uniform grid of :func:`input_cells` would not have
+    the origin as a grid point and would overestimate ``||u||_2`` near it by up to half a cell; here the
+    interpolant is exact at the origin and along every edge through it.
+    """
+    lo, hi = input_box.lo, input_box.hi
+    breaks = [[lo[i], 0.0, hi[i]] if lo[i] < 0.0 < hi[i] else [lo[i], hi[i]] for i in range(lo.shape[0])]
+    Hs, gs, ws, as_ = [], [], [], []
+    for idx in itertools.product(*[range(len(b) - 1) for b in breaks]):
+        clo = np.array([breaks[i][j] for i, j in enumerate(idx)])
+        chi = np.array([breaks[i][j + 1] for i, j in enumerate(idx)])
+        _kuhn_l2_cells(clo, chi, chi - clo, Hs, gs, ws, as_)
     return InputCells(np.stack(Hs), np.stack(gs), np.stack(ws), np.array(as_))
 
 
@@ -400,7 +423,8 @@ def robust_facet_reachability(tiles_lo, tiles_hi, centers: ModelBatch, eps, inpu
                               exit_margin=0.05, side_margin=0.05, remainder=0.0,
                               rule: str = DEFAULT_RULE, gamma: float = DEFAULT_GAMMA,
                               robust_fraction: float = DEFAULT_ROBUST_FRACTION,
-                              controls: bool = True, eps_origin=None, facet_mask=None) -> FacetReachability:
+                              controls: bool = True, eps_origin=None, facet_mask=None,
+                              cells: InputCells | None = None) -> FacetReachability:
     """Vertex conditions for every model in Theta (``sense="certify"``) or for some model, row by row
     (``sense="expand"``, the paper's expanded set, eq. nonreachableCondition), for all tiles/facets.
 
@@ -413,7 +437,9 @@ def robust_facet_reachability(tiles_lo, tiles_hi, centers: ModelBatch, eps, inpu
     ``controls=False`` skips stage 2 (feasibility and ``t*`` only). ``eps_origin`` (T, n): measure
     the ``eps_A`` term as ``||v_j - eps_origin||`` instead (zeros: the paper's intercept form, where
     the bound reads ``eps_A ||v_j|| + eps_c``). ``facet_mask`` (T, 2n) bool: solve only those
-    facets (the others come back infeasible with NaN robustness).
+    facets (the others come back infeasible with NaN robustness). ``cells``: input cells to use
+    when ``eps_B > 0`` (default :func:`input_cells` of ``input_box``; e.g.
+    :func:`input_cells_about_origin`).
     """
     if sense not in ("certify", "expand"):
         raise ValueError(f"sense must be 'certify' or 'expand', got {sense!r}")
@@ -441,7 +467,8 @@ def robust_facet_reachability(tiles_lo, tiles_hi, centers: ModelBatch, eps, inpu
         raise ShapeError(f"facet_mask: expected ({T}, {2 * n}), got {mask.shape}")
     kappa = 1.0 if sense == "certify" else -1.0
     robust = bool(np.any(eps[:, 1] > 0))
-    cells = input_cells(input_box, bound if robust else "none", cells_per_axis)
+    if cells is None or not robust:
+        cells = input_cells(input_box, bound if robust else "none", cells_per_axis)
     S, q = cells.S, cells.H.shape[1]
 
     verts = _tile_vertices(lo, hi)  # (T, V, n)

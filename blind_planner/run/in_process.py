@@ -28,6 +28,7 @@ from blind_planner.run.recording import write_json_atomic
 from blind_planner.run.results import RunResult
 from blind_planner.run.tracker import RunTracker
 from blind_planner.scenario.config import Scenario
+from blind_planner.views.report import try_run_report
 
 
 @dataclass
@@ -108,9 +109,11 @@ def run_closed_loop(scenario: Scenario, max_steps: int | None = None, progress=N
             io = ident.step(t_ns, x_meas, u_prev)
             if io.abstraction is not None:
                 abstraction = io.abstraction
+                tracker.on_abstraction(abstraction.to_dict())   # what the node publishes
             plan = planner.step(t_ns, x_meas, abstraction, io.abstraction is not None)
             if plan.policy is not None:
                 policy = plan.policy
+                tracker.on_policy(policy.to_dict())
             out = ctrl.step(t_ns, x_meas, abstraction, policy, io.excitation_u)
             for src in (io.events, plan.events, out.events):
                 for e in src:
@@ -152,10 +155,11 @@ def run_closed_loop(scenario: Scenario, max_steps: int | None = None, progress=N
 
 
 def _finish(tracker: RunTracker, out_dir: str | Path | None, wall0: float) -> dict:
-    """Close the tracker's files and, with a run folder, write metrics.json."""
+    """Close the tracker's files and, with a run folder, write metrics.json and report.md."""
     metrics = tracker.close(wall_time_s=time.perf_counter() - wall0, mode_of_run="in_process")
     if out_dir is not None:
         write_json_atomic(Path(out_dir) / "metrics.json", metrics)
+        try_run_report(out_dir)
     return metrics
 
 
@@ -175,13 +179,16 @@ class FolderOutcome:
 
 
 def run_to_folder(scenario: Scenario, out_dir: str | Path) -> FolderOutcome:
-    """Run in process and write metrics.json, trajectory.csv and events.jsonl into ``out_dir``.
+    """Run in process and write metrics.json, trajectory.csv, events.jsonl, views.jsonl and report.md
+    into ``out_dir``.
 
     The files are the ROS run's, written by the same recorder as the run goes; metrics.json is
     written whatever happened (when the loop raises, before the error propagates).
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    for stale in ("metrics.json", "report.md", "figure.png", "views.jsonl"):   # as the ROS run: no old outcome
+        (out / stale).unlink(missing_ok=True)
     scenario.dump(out / "scenario.resolved.yaml")
     res = run_closed_loop(scenario, out_dir=out)   # an interrupt ends it as INTERRUPTED, rows kept
     return FolderOutcome(res.result, res.metrics)

@@ -11,7 +11,7 @@
    subscriptions are matched, then latch the goal on ``goal_pose``;
 5. spin the monitor until the tracker decides the outcome, a node dies, SIGINT/SIGTERM arrives,
    or the wall-clock limit passes; then drain briefly so the last rows are complete;
-6. stop the nodes (SIGINT, SIGTERM, SIGKILL) and write metrics.json - in every case, also after
+6. stop the nodes (SIGINT, SIGTERM, SIGKILL) and write metrics.json and report.md - in every case, also after
    a failure or an interruption (a ``finally``).
 
 ``<run>/run.json`` tells tools which domain the run uses (``blind-planner topics --run DIR``).
@@ -31,7 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
 
-from blind_planner.errors import OrchestratorError
+from blind_planner.errors import ConfigError, OrchestratorError
 from blind_planner.run import ros_env
 from blind_planner.run.processes import (
     NodeDiedError,
@@ -45,8 +45,10 @@ from blind_planner.run.progress import ProgressLine, format_progress
 from blind_planner.run.recording import write_json_atomic
 from blind_planner.run.results import RunResult
 from blind_planner.run.ros_env import domain_id_lease, isolated_env
+from blind_planner.run.run_state import mark_stale, process_start_ticks, run_in_progress
 from blind_planner.scenario.config import NODE_NAMES, Scenario, node_parameter_files
 from blind_planner.topics import APPLIED_CMD, CLOCK, CMD_VEL, GATE_TICK, GROUND_TRUTH_POSE
+from blind_planner.views.report import try_run_report
 
 DEFAULT_WALL_LIMIT_S = 3600.0
 DEFAULT_STARTUP_TIMEOUT_S = 60.0
@@ -105,9 +107,9 @@ class StopRequest:
 
 @contextlib.contextmanager
 def _process_environment(env: dict[str, str]) -> Iterator[None]:
-    """Apply the run's discovery range and log dir to this process while the run's context lives."""
-    keys = ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_LOG_DIR", "ROS_LOCALHOST_ONLY")
-    with ros_env.environment_applied({k: env.get(k) for k in keys}):
+    """Apply the run's discovery range, transport profile and log dir to this process while the run's
+    context lives."""
+    with ros_env.environment_applied({k: env.get(k) for k in ros_env.PROCESS_KEYS}):
         yield
 
 
@@ -135,7 +137,8 @@ def _died(p: NodeProcess) -> dict:
 
 
 def _write_run_info(out: Path, domain_id: int, group: ProcessGroup | None, state: str, **extra) -> None:
-    info = {"pid": os.getpid(), "domain_id": domain_id, "state": state,
+    info = {"pid": os.getpid(), "pid_start": process_start_ticks(os.getpid()), "domain_id": domain_id,
+            "state": state,
             "nodes": {} if group is None else {p.name: {"pid": p.pid, "log": str(p.log_path), "argv": p.argv}
                                                for p in group}}
     info.update(extra)
@@ -253,7 +256,7 @@ class _Run:
         self.report(str(exc))
 
     def shut_down(self) -> dict:
-        """Stop the nodes, close the bag and the context, write metrics.json; return the metrics."""
+        """Stop the nodes, close the bag and the context, write metrics.json and report.md; return the metrics."""
         self.line.close()
         self.t_end = self.t_end or time.monotonic()
         exit_codes: dict[str, int | None] = {}
@@ -277,6 +280,7 @@ class _Run:
             bag="bag" if self.record and self.monitor is not None else None)
         write_json_atomic(self.out / "metrics.json", metrics)
         _write_run_info(self.out, self.domain_id, self.group, "finished", result=metrics["result"])
+        try_run_report(self.out)
         return metrics
 
 
@@ -295,7 +299,15 @@ def run(scenario: Scenario, out_dir: str | Path, *, record: bool = True, progres
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    for stale in ("metrics.json", "run.json"):  # a reused folder must not show an old outcome
+    live = run_in_progress(out)
+    if live is not None:
+        raise ConfigError("--out", f"{out} is in use by a running orchestrator (pid {live.get('pid')})")
+    previous = mark_stale(out)
+    if previous is not None:
+        print(f"blind-planner: the previous run in {out} never finished (orchestrator pid {previous.get('pid')} "
+              f"is gone; run.json marked stale); its files are replaced", file=err if err is not None else sys.stderr)
+    # a reused folder must not show an old outcome
+    for stale in ("metrics.json", "run.json", "report.md", "figure.png", "views.jsonl"):
         (out / stale).unlink(missing_ok=True)
     if (out / "bag").exists():
         shutil.rmtree(out / "bag")

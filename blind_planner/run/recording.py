@@ -12,7 +12,10 @@ import csv
 import json
 import math
 import os
+import struct
+import time
 from collections.abc import Iterable
+from io import BytesIO
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +24,13 @@ from typing import Any
 ROW_LAG_STEPS = 100
 #: rosbag2 metadata version written (9 is what Jazzy's rosbag2 writes).
 BAG_VERSION = 9
+#: Wall seconds between two closed MCAP chunks: the most a SIGKILLed recorder loses (docs/ARCHITECTURE.md §6).
+BAG_FLUSH_PERIOD_S = 0.5
+#: Keys of the bag's ``custom_data`` (metadata.yaml and the MCAP's rosbag2 metadata record).
+BAG_KEY_SCENARIO = "blind_planner.scenario"          # the resolved scenario, YAML text
+BAG_KEY_SEEDS = "blind_planner.seeds"                # JSON {"gate": .., "risk": .., "sim": ..}
+BAG_KEY_TIME = "blind_planner.time"                  # "sim": log times are sim time in ns (t_k = k * period)
+BAG_KEY_RECORDING = "blind_planner.recording"        # "complete" or "repaired" (see run.bag_repair)
 
 
 def fmt_float(v: float) -> str:
@@ -259,15 +269,26 @@ class BagWriter:
     ``topics`` maps the resolved topic name to ``(msgtype, latched)``, msgtype like
     ``geometry_msgs/msg/PoseStamped``; message definitions come from rosbags' Jazzy type store.
     Latched topics are declared with transient-local offered QoS so a player republishes them so.
+    ``custom_data`` (str -> str) goes into metadata.yaml's ``custom_data`` (see :func:`bag_custom_data`).
+
+    Crash safety: the schema and channel records go to the file first, outside any chunk, and
+    :meth:`flush` (called on every write once ``flush_period_s`` wall seconds have passed, and by the
+    run monitor's timer) closes the pending chunk and hands it to the OS. A recorder that is
+    SIGKILLed leaves an MCAP without summary and footer whose complete chunks
+    :func:`blind_planner.run.bag_repair.repair_bag` turns back into a readable bag.
     """
 
-    def __init__(self, path: str | Path, topics: dict[str, tuple[str, bool]], version: int = BAG_VERSION):
+    def __init__(self, path: str | Path, topics: dict[str, tuple[str, bool]], version: int = BAG_VERSION,
+                 custom_data: dict[str, str] | None = None, flush_period_s: float | None = BAG_FLUSH_PERIOD_S):
         from rosbags.rosbag2 import StoragePlugin, Writer
         from rosbags.typesys import Stores, get_typestore
 
         self.path = Path(path)
         self.typestore = get_typestore(Stores.ROS2_JAZZY)
+        self.flush_period_s = flush_period_s
         self._writer = Writer(self.path, version=version, storage_plugin=StoragePlugin.MCAP)
+        for key, value in (custom_data or {}).items():
+            self._writer.set_custom_data(key, value)
         self._writer.open()
         self._connections = {}
         self.counts: dict[str, int] = {}
@@ -275,6 +296,28 @@ class BagWriter:
             self._connections[topic] = self._writer.add_connection(
                 topic, msgtype, typestore=self.typestore, offered_qos_profiles=[_bag_qos(latched)])
             self.counts[topic] = 0
+        self.chunks_flushed = 0
+        self._last_flush = time.monotonic()
+        self._write_definitions()
+
+    def _mcap(self):
+        """rosbags' MCAP storage writer when it has the internals :meth:`flush` relies on, else None."""
+        storage = getattr(self._writer, "storage", None) if self._writer is not None else None
+        chunk = getattr(storage, "chunk", None)
+        if storage is None or not hasattr(storage, "close_chunk") or not hasattr(chunk, "bio") \
+                or not hasattr(chunk, "msgs") or not hasattr(storage, "bio"):
+            return None
+        return storage
+
+    def _write_definitions(self) -> None:
+        """Move the schema and channel records out of the pending chunk to the file's start (MCAP
+        allows them outside chunks), so that even a bag killed before its first chunk names its topics."""
+        storage = self._mcap()
+        if storage is None or storage.chunk.msgs:
+            return
+        storage.bio.write(storage.chunk.bio.getvalue())
+        storage.chunk.bio = BytesIO()
+        storage.bio.flush()
 
     def write(self, topic: str, data: bytes | memoryview, stamp_ns: int) -> None:
         """Append one CDR message with log time ``stamp_ns`` (ignored once closed)."""
@@ -282,11 +325,123 @@ class BagWriter:
             return
         self._writer.write(self._connections[topic], int(stamp_ns), bytes(data))
         self.counts[topic] += 1
+        if self.flush_period_s is not None and time.monotonic() - self._last_flush >= self.flush_period_s:
+            self.flush()
+
+    def flush(self) -> bool:
+        """Close the pending chunk (if it holds messages) and flush the file; True when a chunk went out."""
+        self._last_flush = time.monotonic()
+        storage = self._mcap()
+        if storage is None or not storage.chunk.msgs:
+            return False
+        storage.close_chunk()
+        storage.bio.flush()
+        self.chunks_flushed += 1
+        return True
 
     def close(self) -> None:
+        """Write the summary, footer and metadata.yaml (a complete, indexed bag)."""
         if self._writer is not None:
             self._writer.close()
             self._writer = None
+
+
+def bag_custom_data(scenario_yaml: str, seeds: dict[str, int], recording: str = "complete") -> dict[str, str]:
+    """The bag's ``custom_data``: resolved scenario (YAML text), seeds (JSON), time base, how it was written."""
+    return {BAG_KEY_SCENARIO: scenario_yaml, BAG_KEY_SEEDS: json.dumps(seeds, sort_keys=True),
+            BAG_KEY_TIME: "sim", BAG_KEY_RECORDING: recording}
+
+
+def scenario_custom_data(scenario, recording: str = "complete") -> dict[str, str]:
+    """:func:`bag_custom_data` of a :class:`~blind_planner.scenario.config.Scenario`."""
+    import yaml
+
+    seeds = {k: int(scenario[f"{k}.seed"]) for k in ("gate", "risk", "sim")}
+    return bag_custom_data(yaml.safe_dump(scenario.data, sort_keys=False), seeds, recording)
+
+
+# -- the bag's time line: sim time ----------------------------------------------------------------
+
+def _cdr_little_endian(data: bytes | memoryview) -> bool:
+    """Byte order of a CDR buffer from its encapsulation header (0x0001 CDR_LE, 0x0000 CDR_BE)."""
+    return len(data) >= 2 and (data[1] & 1) == 1
+
+
+def cdr_leading_time_ns(data: bytes | memoryview) -> int | None:
+    """The ``builtin_interfaces/Time`` a CDR message starts with (``header.stamp`` of every stamped
+    message, the time of a ``rosgraph_msgs/Clock``), in ns; None if too short or negative."""
+    if len(data) < 12:
+        return None
+    sec, nsec = struct.unpack_from("<iI" if _cdr_little_endian(data) else ">iI", data, 4)
+    if sec < 0 or nsec >= 1_000_000_000:
+        return None
+    return sec * 1_000_000_000 + nsec
+
+
+def cdr_string(data: bytes | memoryview) -> str | None:
+    """The text of a CDR ``std_msgs/String`` (None when malformed)."""
+    if len(data) < 8:
+        return None
+    (size,) = struct.unpack_from("<I" if _cdr_little_endian(data) else ">I", data, 4)
+    raw = bytes(data[8:8 + size])
+    if len(raw) != size:
+        return None
+    return raw.rstrip(b"\0").decode("utf-8", errors="replace")
+
+
+def json_stamp_ns(data: bytes | memoryview) -> int | None:
+    """``data.stamp_ns`` of a CDR String holding a JSON envelope ``{"schema", "version", "data"}``."""
+    text = cdr_string(data)
+    if not text or len(text) > 16 * 2**20:
+        return None
+    try:
+        doc = json.loads(text)
+    except ValueError:
+        return None
+    stamp = doc.get("data", {}).get("stamp_ns") if isinstance(doc, dict) and isinstance(doc.get("data"), dict) \
+        else None
+    return stamp if isinstance(stamp, int) and not isinstance(stamp, bool) else None
+
+
+class SimTimeline:
+    """Log times of a sim-time bag (docs/ARCHITECTURE.md §6, "Bag").
+
+    Every message is logged at its sim time: ``kind`` ``"clock"`` the clock value, ``"header"`` the
+    header stamp, ``"json"`` the JSON document's ``data.stamp_ns`` (ticks, controller state, abstraction,
+    policy, stamped status events), ``"goal"`` the header stamp unless 0 (0 = "the next step"),
+    ``"given"`` the ``stamp_ns`` passed in (the markers' step). A message without a usable stamp (none,
+    negative, or beyond ``limit_ns``, such as a wall-clock stamp) gets the latest step's sim time seen
+    so far. Only ``/clock`` moves the latest step: other stamps may name a future step (a goal's, a
+    ``goal_accepted`` status stamped with the step a scheduled goal change holds from).
+    """
+
+    def __init__(self, limit_ns: int | None = None):
+        self.limit_ns = limit_ns
+        self.latest_ns = 0
+
+    def _usable(self, stamp: int | None) -> bool:
+        return stamp is not None and stamp >= 0 and (self.limit_ns is None or stamp <= self.limit_ns)
+
+    def stamp_of(self, kind: str, data: bytes | memoryview, stamp_ns: int | None = None) -> int | None:
+        """The message's own sim stamp (None: it has none)."""
+        if kind in ("clock", "header"):
+            return cdr_leading_time_ns(data)
+        if kind == "goal":
+            stamp = cdr_leading_time_ns(data)
+            return None if stamp == 0 else stamp
+        if kind == "json":
+            return json_stamp_ns(data)
+        if kind == "given":
+            return stamp_ns
+        return None
+
+    def log_time(self, kind: str, data: bytes | memoryview, stamp_ns: int | None = None) -> int:
+        stamp = self.stamp_of(kind, data, stamp_ns)
+        if not self._usable(stamp):
+            return self.latest_ns
+        if kind == "clock":
+            self.latest_ns = max(self.latest_ns, stamp)
+        return stamp
 
 
 def _bag_qos(latched: bool):
@@ -308,6 +463,14 @@ def read_bag_counts(path: str | Path) -> dict[str, int]:
         for conn, _t, _raw in reader.messages():
             counts[conn.topic] = counts.get(conn.topic, 0) + 1
     return counts
+
+
+def read_bag_custom_data(path: str | Path) -> dict[str, str]:
+    """The ``custom_data`` of a rosbag2 folder's metadata.yaml ({} when there is none)."""
+    import yaml
+
+    info = yaml.safe_load((Path(path) / "metadata.yaml").read_text()) or {}
+    return dict((info.get("rosbag2_bagfile_information") or {}).get("custom_data") or {})
 
 
 def read_trajectory(path: str | Path) -> tuple[list[str], list[list[str]]]:

@@ -336,7 +336,20 @@ def run(args: argparse.Namespace, out=None) -> int:
         print(exc, file=sys.stderr)
         return EXIT_USAGE
     if getattr(args, "run", None):  # runs discover on localhost only; match them
-        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+        from blind_planner.run.ros_env import PROFILE_FILE_NAME
+        from blind_planner.run.run_state import mark_stale
+
+        profile = Path(args.run) / "ros_log" / PROFILE_FILE_NAME   # the run's UDP-only transport, if it has one
+        if profile.exists() and os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp") == "rmw_fastrtps_cpp":
+            os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(profile.resolve())
+            os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SUBNET"
+        else:
+            os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+
+        stale = mark_stale(args.run)
+        if stale is not None:
+            print(f"warning: the run in {args.run} was killed (orchestrator pid {stale.get('pid')} is gone; run.json "
+                  f"marked stale): its domain may now belong to another run", file=sys.stderr)
     action = {"list": do_list, "echo": do_echo, "hz": do_hz}[args.topics_command]
     try:
         with graph_node(domain) as (node, executor):

@@ -1,10 +1,11 @@
 """One closed-loop run's bookkeeping, free of ROS: how it ended, its trajectory, events and metrics.
 
 :class:`RunTracker` is fed decoded per-step data (true pose, applied command, gate tick,
-controller state) and the nodes' status payloads; it decides the outcome (success, a failure
-event, the sim-time limit), writes trajectory.csv and events.jsonl as it goes, and assembles
-metrics.json. The ROS run's monitor (:mod:`blind_planner.run.monitor`) and the in-process loop
-(:mod:`blind_planner.run.in_process`) both feed one, so both kinds of run report the same metrics.
+controller state), the nodes' status payloads and the abstraction and policy documents; it decides
+the outcome (success, a failure event, the sim-time limit), writes trajectory.csv, events.jsonl and
+views.jsonl as it goes, and assembles metrics.json. The ROS run's monitor
+(:mod:`blind_planner.run.monitor`) and the in-process loop (:mod:`blind_planner.run.in_process`)
+both feed one, so both kinds of run report the same metrics and write the same files.
 
 Determinism: per-step data is keyed by its stamp and taken in stamp order per stream (repeats of
 a stamp, from the simulator's resend, are ignored); once the outcome is decided at stamp
@@ -23,6 +24,7 @@ import numpy as np
 from blind_planner.run.recording import EventLog, TrajectoryWriter, dedupe_consecutive
 from blind_planner.run.results import RunResult
 from blind_planner.scenario.config import Scenario
+from blind_planner.views.history import VIEWS_FILE, ViewsLog, abstraction_view, policy_view
 
 METRICS_SCHEMA_VERSION = 1
 #: Status ``event`` values that end a run, and how.
@@ -32,6 +34,10 @@ FAILURE_EVENTS = {
     "blind_too_long": RunResult.FAILED_BLIND_TOO_LONG,
     "max_sim_time": RunResult.TIMEOUT,
 }
+
+
+#: The input topic whose rejections the gate's and simulator's status ``rejected`` counts.
+_INPUT_TOPIC = {"observation_gate": "ground_truth/pose", "quadrotor_sim": "cmd_vel"}
 
 
 class RunTracker:
@@ -55,6 +61,8 @@ class RunTracker:
         kw = {} if lag_steps is None else {"lag_steps": lag_steps}
         self.trajectory = TrajectoryWriter(None if out_dir is None else self.out_dir / "trajectory.csv",
                                            self.n, self.m, **kw)
+        #: views.jsonl: every abstraction and policy version (what the figure shows as known at a time)
+        self.views = ViewsLog(None if out_dir is None else self.out_dir / VIEWS_FILE)
         self.result: RunResult | None = None
         self.failure_reason: str | None = None
         self.end_stamp: int | None = None
@@ -80,7 +88,10 @@ class RunTracker:
         self.dropouts = 0
         self.unintended_transitions = 0
         self.status_errors = 0
-        self.rejected_messages = 0
+        self.rejected_messages = 0            # rejected by the run monitor itself
+        #: Messages each node dropped as invalid, per topic (from the nodes' status), and pose conflicts.
+        self.rejections: dict[str, dict[str, int]] = {}
+        self.pose_conflicts: dict[str, int] = {}
         self.node_status: dict[str, dict] = {}
         self._last_status_payload: dict[str, dict] = {}
         self._pose_stamps = 0
@@ -185,6 +196,18 @@ class RunTracker:
             self.events.emit("mode_changed", stamp, mode=mode, previous=None if first else self._mode)
         self._tile, self._mode, self._tile_blind = tile, mode, tile_blind
 
+    def on_abstraction(self, doc: dict) -> None:
+        """An abstraction document (``Abstraction.to_dict()``, as published): one views.jsonl line."""
+        record = abstraction_view(doc)
+        if not self._beyond_end(record["stamp_ns"]):
+            self.views.add(record)
+
+    def on_policy(self, doc: dict) -> None:
+        """A policy document (``Policy.to_dict()``, as published): one views.jsonl line."""
+        record = policy_view(doc)
+        if not self._beyond_end(record["stamp_ns"]):
+            self.views.add(record)
+
     # -- status -----------------------------------------------------------------------------
 
     def on_status(self, data: dict) -> None:
@@ -199,11 +222,14 @@ class RunTracker:
         self._last_status_payload[node] = data
         stamp = data.get("stamp_ns")
         stamp = stamp if isinstance(stamp, int) and not isinstance(stamp, bool) else self.sim_now
+        event = data.get("event")
+        self._count_rejections(node, event, data, stamp)   # counts are cumulative: also after the end
         if stamp is not None and self._beyond_end(stamp):
             return
-        event = data.get("event")
         message = str(data.get("message", ""))
         extra = {k: v for k, v in data.items() if k not in ("node", "event", "message", "level", "stamp_ns")}
+        if event == "goal_rejected":
+            self.events.emit("goal_rejected", stamp, node=node, reason=data.get("reason"), goal=data.get("goal"))
         if event == "goal_accepted":
             try:
                 goal = np.asarray(data.get("goal", []), dtype=float)
@@ -235,11 +261,36 @@ class RunTracker:
         if event in FAILURE_EVENTS and not self.ended:
             self.end(FAILURE_EVENTS[event], f"{node}: {message or event}", stamp)
 
+    def _count_rejections(self, node: str, event: Any, data: dict, stamp: int | None) -> None:
+        """Keep each node's cumulative rejection counts (step nodes: ``event: counters`` with
+        ``rejected: {topic: n}``; gate and simulator: ``rejected: n`` on their inputs) and emit an
+        event the first time a (node, topic) rejects something."""
+        rejected = data.get("rejected")
+        if event == "counters" and isinstance(rejected, dict):
+            counts = {str(t): int(n) for t, n in rejected.items() if isinstance(n, int) and not isinstance(n, bool)}
+        elif isinstance(rejected, int) and not isinstance(rejected, bool) and node in _INPUT_TOPIC:
+            counts = {_INPUT_TOPIC[node]: rejected}
+        else:
+            counts = {}
+        counts = {t: n for t, n in counts.items() if n > 0}
+        known = self.rejections.setdefault(node, {}) if counts else self.rejections.get(node, {})
+        for topic, n in counts.items():
+            if n > 0 and known.get(topic, 0) == 0:
+                self.events.emit("message_rejected", stamp, node=node, topic=topic, count=n)
+            known[topic] = max(known.get(topic, 0), n)
+        conflicts = data.get("pose_conflicts")
+        if event == "counters" and isinstance(conflicts, int) and not isinstance(conflicts, bool):
+            if conflicts > 0 and self.pose_conflicts.get(node, 0) == 0:
+                self.events.emit("pose_conflict", stamp, node=node, count=conflicts)
+            self.pose_conflicts[node] = max(self.pose_conflicts.get(node, 0), conflicts)
+
     def note_rejected(self, topic: str, reason: str) -> None:
-        """Count a message that failed to decode; the first 20 are logged as events."""
+        """Count a message the run monitor failed to decode; the first 20 are logged as events."""
         self.rejected_messages += 1
+        self.rejections.setdefault("run_monitor", {})
+        self.rejections["run_monitor"][topic] = self.rejections["run_monitor"].get(topic, 0) + 1
         if self.rejected_messages <= 20:
-            self.events.emit("message_rejected", self.sim_now, topic=topic, reason=reason)
+            self.events.emit("message_rejected", self.sim_now, node="run_monitor", topic=topic, reason=reason)
 
     # -- results ----------------------------------------------------------------------------
 
@@ -285,7 +336,9 @@ class RunTracker:
             "dropouts": self.dropouts,
             "unintended_transitions": self.unintended_transitions,
             "status_errors": self.status_errors,
-            "rejected_messages": self.rejected_messages,
+            "rejected_messages": sum(n for counts in self.rejections.values() for n in counts.values()),
+            "rejections": self.rejections,
+            "pose_conflicts": sum(self.pose_conflicts.values()),
             "final_error_m": None if last is None else float(np.linalg.norm(last[1] - self.target_at(last[0]))),
             "final_position": None if last is None else last[1].tolist(),
             "sim_time_s": None if last is None else last[0] / 1e9,
@@ -309,4 +362,5 @@ class RunTracker:
         metrics = self.metrics(**extra)
         self.events.emit("run_end", self.end_stamp, result=metrics["result"], reason=metrics["failure_reason"])
         self.events.close()
+        self.views.close(self.end_stamp)   # versions stamped before the end step, in stamp order
         return metrics

@@ -57,11 +57,17 @@ DEFAULTS: dict[str, Any] = {
         "blind_exit_margin": 0.1,
     },
     "reachability": {"exit_margin": 0.05, "side_margin": 0.05, "bounds_reference": "intersection"},
+    # noise_model: auto (the position fit once the poses turn out noisy) | none (finite differences only);
+    # max_velocity_error (m/s) and max_noisy_steps: readiness of the position fit
+    # (blind_planner.models.identification, docs/ARCHITECTURE.md §4.3).
     "identification": {"min_samples": 6, "excitation_amplitude": 1.0, "max_condition": 1.0e3,
-                       "refit_while_driving": False},
+                       "refit_while_driving": False, "noise_model": "auto", "max_velocity_error": 0.15,
+                       "max_noisy_steps": 200},
     # max_dropout_steps: consecutive missing poses in observed tiles bridged by dead reckoning
-    # (blind_planner.cores.dead_reckoning); 0 = every missing pose is sight loss.
-    "control": {"rate_hz": 20.0, "blind_watchdog_s": 30.0, "max_dropout_steps": 0},
+    # (blind_planner.cores.dead_reckoning); 0 = every missing pose is sight loss (the paper). 3 from
+    # the loss figures (docs/RELIABILITY.md, docs/ARCHITECTURE.md §4.10): at 40 % loss 0 fails 10/10
+    # runs, 3 succeeds 9/10 and 6 8/10; no effect without pose loss.
+    "control": {"rate_hz": 20.0, "blind_watchdog_s": 30.0, "max_dropout_steps": 3},
     "sim": {
         "lockstep": True,
         "real_time_factor": 0.0,
@@ -105,16 +111,18 @@ _ENUMS = {
     "risk.schedule": ("robust", "paper"),
     "reachability.bounds_reference": ("intersection", "nearest"),
     "sim.tracking": ("kinematic", "dynamic"),
+    "identification.noise_model": ("auto", "none"),
 }
 _POSITIVE = ("target_tolerance", "partition.coarse_size", "partition.h_min", "exploration.C_u",
              "exploration.beta_u", "control.rate_hz", "control.blind_watchdog_s", "sim.max_sim_time",
              "sim.command_timeout_s", "sim.altitude", "risk.failure_cost", "risk.blind_exit_margin",
-             "identification.excitation_amplitude", "identification.max_condition")
+             "identification.excitation_amplitude", "identification.max_condition",
+             "identification.max_velocity_error")
 _NON_NEGATIVE = ("lipschitz.L_df", "lipschitz.L_g", "risk.lambda", "sim.real_time_factor", "gate.noise_std",
                  "reachability.exit_margin", "reachability.side_margin")
 _INTEGERS = ("risk.n_samples", "risk.seed", "sim.seed", "gate.seed", "identification.min_samples",
-             "control.max_dropout_steps")
-_AT_LEAST = {"identification.min_samples": 3}
+             "control.max_dropout_steps", "identification.max_noisy_steps")
+_AT_LEAST = {"identification.min_samples": 3, "identification.max_noisy_steps": 1}
 _BOOLS = ("sim.lockstep", "sim.gui", "identification.refit_while_driving")
 
 

@@ -93,6 +93,11 @@ class GoalSchedule:
                        horizon_ns=scenario.max_stamp_ns)
         for stamp_ns, goal in scenario.goal_changes:
             schedule.schedule(goal, stamp_ns)
+        # The orchestrator latches the scenario's target stamped 0 on goal_pose: a node that hears it
+        # late (after a scheduled change took effect) must not switch back. To return to the target
+        # during a run, send it stamped with the sim time it should hold from.
+        schedule._scheduled_keys[schedule._key(scenario.target, 0)] = ScheduledGoal(
+            np.asarray(scenario.target, dtype=float).copy(), 0, 0, False, False)
         return schedule
 
     def schedule(self, goal, stamp_ns: int) -> ScheduledGoal:
