@@ -1,8 +1,11 @@
 """Abstraction and policy -> visualization_msgs/MarkerArray (RViz / Foxglove).
 
-Namespaces: ``tiles`` (one flat cube per tile: observed grey, blind dark, identified green,
-target gold), ``policy`` (an arrow per tile toward its policy facet: blue observed, red blind),
-``route`` (a line strip through the nominal route's facet midpoints). :func:`vehicle_marker` is the
+The same layers as the run figure (``blind-planner plot``). Namespaces: ``tiles`` (one flat cube per
+tile: observed grey, blind dark, identified green, start yellow, target gold), ``facets`` (a short
+arrow per certified facet, blue, and per excluded facet, red, from the tile's ``facet_labels``; id
+``tile * 2n + facet``), ``policy`` (an arrow per tile toward its policy facet: blue observed, red
+blind), ``route`` (a red line strip through the nominal route's tile centres, id 0). Every id is
+stable, so a viewer updates in place; a DELETEALL first clears tiles that a split retired. :func:`vehicle_marker` is the
 vehicle (the run monitor's ``blind_planner/vehicle_marker``): a sphere at the true position, green
 when the gate can see it, red inside a blind region.
 """
@@ -19,7 +22,8 @@ from .stamps import ns_to_stamp
 _COLORS = {
     "observed": (0.7, 0.7, 0.7, 0.25), "identified": (0.2, 0.8, 0.2, 0.35), "blind": (0.1, 0.1, 0.1, 0.6),
     "target": (1.0, 0.8, 0.0, 0.6), "arrow_obs": (0.1, 0.3, 1.0, 0.9), "arrow_blind": (1.0, 0.1, 0.1, 0.9),
-    "route": (1.0, 0.0, 0.0, 1.0), "vehicle_seen": (0.1, 0.8, 0.1, 1.0), "vehicle_blind": (0.9, 0.1, 0.1, 1.0),
+    "route": (1.0, 0.0, 0.0, 1.0), "start": (1.0, 1.0, 0.0, 0.6), "certified": (0.1, 0.3, 1.0, 0.8),
+    "excluded": (1.0, 0.1, 0.1, 0.8), "vehicle_seen": (0.1, 0.8, 0.1, 1.0), "vehicle_blind": (0.9, 0.1, 0.1, 1.0),
 }
 #: Diameter of the vehicle sphere (m).
 VEHICLE_SIZE_M = 0.3
@@ -51,10 +55,23 @@ def abstraction_markers(abstraction, policy=None, stamp_ns: int = 0, frame_id: s
         m.pose.orientation.w = 1.0
         size = list(info.box.size) + [0.02, 0.02]
         m.scale.x, m.scale.y, m.scale.z = float(size[0]) * 0.98, float(size[1]) * 0.98, 0.02
-        kind = "target" if tid == abstraction.target_tile else (
+        start = policy is not None and tid == getattr(policy, "start_tile", None)
+        kind = "target" if tid == abstraction.target_tile else "start" if start else (
             "blind" if info.blind else ("identified" if info.identified else "observed"))
         m.color = _color(kind)
         arr.markers.append(m)
+        labels = list(getattr(info, "facet_labels", []) or [])
+        for facet, label in enumerate(labels):
+            if label not in ("certified", "excluded"):
+                continue
+            f = Marker()
+            f.header.frame_id, f.header.stamp = frame_id, stamp
+            f.ns, f.id, f.type, f.action = "facets", int(tid) * len(labels) + facet, Marker.ARROW, Marker.ADD
+            mid = np.asarray(info.box.facet_center(facet), dtype=float)
+            f.points = [_point(c + 0.6 * (mid - c), 0.03), _point(c + 0.9 * (mid - c), 0.03)]
+            f.scale.x, f.scale.y, f.scale.z = 0.03, 0.08, 0.06
+            f.color = _color(label)
+            arr.markers.append(f)
         if policy is not None and tid in policy.actions:
             facet, _ = policy.actions[tid]
             a = Marker()
@@ -64,6 +81,16 @@ def abstraction_markers(abstraction, policy=None, stamp_ns: int = 0, frame_id: s
             a.scale.x, a.scale.y, a.scale.z = 0.05, 0.12, 0.1
             a.color = _color("arrow_blind" if info.blind else "arrow_obs")
             arr.markers.append(a)
+    route = [t for t in (getattr(policy, "route", None) or []) if t in abstraction.tiles]
+    if len(route) >= 2:
+        r = Marker()
+        r.header.frame_id, r.header.stamp = frame_id, stamp
+        r.ns, r.id, r.type, r.action = "route", 0, Marker.LINE_STRIP, Marker.ADD
+        r.pose.orientation.w = 1.0
+        r.points = [_point(abstraction.tiles[t].box.center, 0.08) for t in route]
+        r.scale.x = 0.06
+        r.color = _color("route")
+        arr.markers.append(r)
     return arr
 
 
