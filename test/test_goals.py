@@ -157,3 +157,17 @@ def test_scenario_goal_changes_are_scheduled_from_the_scenario_not_from_messages
     planner = PlannerCore(s)
     assert planner.goals.scheduled and planner.goals.due(950_000_000) is None
     assert planner.goals.due(1_000_000_000).goal.tolist() == [-3.0, -2.5]
+
+
+def test_the_tracker_records_scheduled_goal_changes_from_the_scenario(tmp_path):
+    """No status message is needed: a ROS run whose planner status reached the monitor late (or
+    never) records the same goal_accepted event and success rule as the in-process run."""
+    from blind_planner.run.recording import read_events
+
+    s = Scenario.load("config/ci_small.yaml", ["goal_changes=[{at_s: 1.0, goal: [-3.0, -2.5]}]"])
+    tracker = RunTracker(s, tmp_path)
+    assert tracker.target_at(950_000_000).tolist() == s.target.tolist()
+    assert tracker.target_at(1_000_000_000).tolist() == [-3.0, -2.5]
+    tracker.close()
+    assert [(e["event"], e["stamp_ns"], e["goal"]) for e in read_events(tmp_path / "events.jsonl")
+            if e["event"] == "goal_accepted"] == [("goal_accepted", 1_000_000_000, [-3.0, -2.5])]

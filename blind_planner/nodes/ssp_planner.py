@@ -53,8 +53,9 @@ class SspPlanner(StepNode, Node):
         self.create_subscription(PoseStamped, POSE, self.on_pose, STEP_QOS)
         self.create_subscription(String, ABSTRACTION, self.on_abstraction, LATCHED_QOS)
         subscribe_goal(self, self._on_goal)
-        for scheduled in self.core.goals.scheduled:   # the scenario's goal changes (scenario.goals)
-            self._report_accepted(scheduled)
+        for scheduled in self.core.goals.scheduled:   # the scenario's goal changes: the run record has
+            self.get_logger().info(f"goal {scheduled.goal.tolist()} scheduled by the scenario from "   # them too
+                                   f"t >= {scheduled.effective_ns / 1e9:g} s")
         self.get_logger().info(f"lambda = {lam:g}, cost model {self.scenario['risk.cost_model']}, "
                                f"estimator {self.scenario['risk.estimator']}")
 

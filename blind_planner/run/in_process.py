@@ -84,11 +84,7 @@ def run_closed_loop(scenario: Scenario, max_steps: int | None = None, progress=N
     abstraction = policy = None
     sim = None
     try:
-        for scheduled in planner.goals.scheduled:   # the scenario's goal changes, queued by each core
-            tracker.on_status(_status("ssp_planner", scheduled.effective_ns,
-                                      {"event": "goal_accepted", "goal": scheduled.goal.tolist(),
-                                       "requested_ns": scheduled.requested_ns, "late": scheduled.late,
-                                       "wall_clock": scheduled.wall_clock}))
+        # the scenario's goal changes are queued by each core and recorded by the tracker from the scenario
         sim = SimCore(scenario.dynamics(), scenario.start, scenario.dt, altitude=float(scenario["sim.altitude"]),
                       tracking=scenario["sim.tracking"])
         # the simulator node's stepping rules (lockstep; no peers to wait for, no resends)

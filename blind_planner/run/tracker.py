@@ -95,6 +95,15 @@ class RunTracker:
         self.node_status: dict[str, dict] = {}
         self._last_status_payload: dict[str, dict] = {}
         self._pose_stamps = 0
+        # The scenario's goal changes are known before the run, to the cores and to the record alike
+        # (scenario.goals): taking them from the planner's status would make the record depend on when
+        # a late-matching subscription delivers it.
+        from blind_planner.scenario.goals import GoalSchedule
+
+        for scheduled in GoalSchedule.for_scenario(scenario).scheduled:
+            self.on_status({"node": "ssp_planner", "level": "ok", "event": "goal_accepted",
+                            "stamp_ns": scheduled.effective_ns, "goal": scheduled.goal.tolist(),
+                            "requested_ns": scheduled.requested_ns, "late": False, "wall_clock": False})
 
     # -- outcome ----------------------------------------------------------------------------
 
