@@ -239,19 +239,11 @@ def rollout_first_exit(
     def exact_step(h):
         key = round(h, 12)
         if key not in cache:
-            M = np.zeros((N, n + m + 1, n + m + 1))
-            M[:, :n, :n] = A
-            M[:, :n, n:n + m] = B
-            M[:, :n, -1] = b0
-            E = expm_small(M * h)
-            cache[key] = (E[:, :n, :n], E[:, :n, n:n + m], E[:, :n, -1])
+            cache[key] = _step_maps(A, B, b0, h)
         return cache[key]
 
     def input_at(t):
-        u = schedule.input_at(t)
-        if u is None:
-            return schedule.inputs[-1] if tail == "hold" else np.zeros(m)
-        return u
+        return _schedule_input(schedule, t, tail, m)
 
     labels = np.full(N, -1, dtype=int)
     times = np.full(N, np.nan)
@@ -289,15 +281,7 @@ def rollout_first_exit(
             g_new = xn @ normals.T - offsets
             out = np.any(g_new > 0, axis=1)
             if np.any(out):
-                gp, gn = g_prev[out], g_new[out]
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    frac = np.where(gn > 0, gp / (gp - gn), np.inf)
-                f = np.argmin(frac, axis=1)
-                fr = np.clip(frac[np.arange(f.size), f], 0.0, 1.0)
-                o = idx[out]
-                labels[o] = f
-                times[o] = t + fr * h
-                points[o] = x[out] + fr[:, None] * (xn[out] - x[out])
+                _record_exits(out, idx, x, xn, g_prev, g_new, t, h, labels, times, points)
                 keep = ~out
                 idx, x, g_prev = idx[keep], xn[keep], g_new[keep]
                 A_a, B_a, c_a = A[idx], B[idx], c[idx]
@@ -362,22 +346,12 @@ def rollout_first_exit_entries(
             parts = []
             for (A, B, c) in samples:
                 A, B, c = np.asarray(A, float), np.asarray(B, float), np.asarray(c, float)
-                Ne = c.shape[0]
-                M = np.zeros((Ne, n + m + 1, n + m + 1))
-                M[:, :n, :n] = A
-                M[:, :n, n:n + m] = B
-                M[:, :n, -1] = c - np.einsum("sij,j->si", A, x_ref)
-                Ex = expm_small(M * h)
-                parts.append((Ex[:, :n, :n], Ex[:, :n, n:n + m], Ex[:, :n, -1]))
+                parts.append(_step_maps(A, B, c - np.einsum("sij,j->si", A, x_ref), h))
             cache[key] = tuple(np.concatenate([pt[i] for pt in parts]) for i in range(3))
         return cache[key]
 
     def input_at(e, t):
-        sc = schedules[e]
-        u = sc.input_at(t)
-        if u is None:
-            return sc.inputs[-1] if tail == "hold" else np.zeros(m)
-        return u
+        return _schedule_input(schedules[e], t, tail, m)
 
     labels = np.full(N, -1, dtype=int)
     times = np.full(N, np.nan)
@@ -462,6 +436,26 @@ def rollout_first_exit_entries(
         t = grid_next   # rollout_first_exit sets t = min(grid, t_end): an entry ended here leaves next pass
     return [(labels[starts[e]:starts[e + 1]], times[starts[e]:starts[e + 1]], points[starts[e]:starts[e + 1]])
             for e in range(E)]
+
+
+def _step_maps(A: np.ndarray, B: np.ndarray, b0: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact discretisation over ``h`` of ``xdot = A x + B u + b0`` per sample (``A`` ``(N, n, n)``,
+    ``B`` ``(N, n, m)``, ``b0`` ``(N, n)``, input held): ``x' = Phi x + Gam u + gam``."""
+    N, n, m = B.shape
+    M = np.zeros((N, n + m + 1, n + m + 1))
+    M[:, :n, :n] = A
+    M[:, :n, n:n + m] = B
+    M[:, :n, -1] = b0
+    E = expm_small(M * h)
+    return E[:, :n, :n], E[:, :n, n:n + m], E[:, :n, -1]
+
+
+def _schedule_input(schedule: OpenLoopSchedule, t: float, tail: str, m: int) -> np.ndarray:
+    """The schedule's input at ``t``; past its end the last input (``tail="hold"``) or zero."""
+    u = schedule.input_at(t)
+    if u is None:
+        return schedule.inputs[-1] if tail == "hold" else np.zeros(m)
+    return u
 
 
 def _record_exits(out, idx, x, xn, g_prev, g_new, t, h, labels, times, points) -> None:

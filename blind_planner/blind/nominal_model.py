@@ -517,14 +517,9 @@ class _AlternatingSolver:
         self.jdu.value, self.jdb.value, self.jdr.value = du, db, dr
         if not self._solve(self.prob_j):
             return None
-        out = [np.zeros((p.n, p.n)), np.zeros((p.n, p.m)), np.zeros(p.n)]
-        rho_new = np.ones(3)
-        shapes = [(p.n, p.n), (p.n, p.m), (p.n,)]
-        for k, (x, r) in self.vars_j.items():
-            out[k] = np.asarray(x.value).reshape(shapes[k])
-            rho_new[k] = float(np.clip(r.value, 0.0, 1.0))
+        CA, CB_new, Cc, rho_new = self._centres_and_radii(self.vars_j)
         U_new = np.clip(np.asarray(self.jU.value), p.u_lo, p.u_hi)
-        return out[0], out[1], out[2], rho_new, U_new
+        return CA, CB_new, Cc, rho_new, U_new
 
     def _solve(self, prob) -> bool:
         cp = self.cp
@@ -546,10 +541,16 @@ class _AlternatingSolver:
         self.u_norm_r.value = np.linalg.norm(U[j], axis=1)
         if not self._solve(self.prob_c):
             return None
+        return self._centres_and_radii(self.vars_c)
+
+    def _centres_and_radii(self, variables: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(C_A, C_B, C_c, rho)`` from a solved problem's ``{block: (centre, radius)}`` variables;
+        blocks not optimised keep centre 0 and radius 1."""
+        p = self.p
         out = [np.zeros((p.n, p.n)), np.zeros((p.n, p.m)), np.zeros(p.n)]
         rho = np.ones(3)
         shapes = [(p.n, p.n), (p.n, p.m), (p.n,)]
-        for k, (x, r) in self.vars_c.items():
+        for k, (x, r) in variables.items():
             out[k] = np.asarray(x.value).reshape(shapes[k])
             rho[k] = float(np.clip(r.value, 0.0, 1.0))
         return out[0], out[1], out[2], rho

@@ -334,14 +334,21 @@ def identify_affine(
     r = model.velocity(X, U) - Xdot
     rms = float(np.sqrt(np.mean(np.sum(r * r, axis=1))))
     rms_out = np.sqrt(np.mean(r * r, axis=0))
-    reasons = []
-    if N < min_samples:
-        reasons.append(f"too few samples: {N} < {min_samples}")
-    if not cond <= max_condition:
-        reasons.append(f"ill-conditioned regressor: condition number {cond:.3g} > {max_condition:.3g}")
+    reasons = _data_problems(N, min_samples, cond, max_condition)
     if not rms <= max_residual:
         reasons.append(f"residual {rms:.3g} m/s > {max_residual:.3g} m/s")
     return IdentificationResult(model, rms, cond, N, not reasons, "; ".join(reasons), rms_out)
+
+
+def _data_problems(count: int, min_samples: int, cond: float, max_condition: float) -> list[str]:
+    """Why a fit's data are not enough yet (both fits' first readiness rules): too few samples, or an
+    ill-conditioned regressor."""
+    reasons = []
+    if count < min_samples:
+        reasons.append(f"too few samples: {count} < {min_samples}")
+    if not cond <= max_condition:
+        reasons.append(f"ill-conditioned regressor: condition number {cond:.3g} > {max_condition:.3g}")
+    return reasons
 
 
 # ---------------------------------------------------------------------------------------- noise-aware fit
@@ -548,11 +555,7 @@ def identify_affine_positions(
     noise = float(np.sqrt(np.mean(sig**2)))
     error = IdentificationError(float(eps_B), float(eps_c), u_ref, noise, confidence)
     bound = error.velocity_bound(reference_input_deviation)
-    reasons = []
-    if K < min_samples:
-        reasons.append(f"too few samples: {K} < {min_samples}")
-    if not cond <= max_condition:
-        reasons.append(f"ill-conditioned regressor: condition number {cond:.3g} > {max_condition:.3g}")
+    reasons = _data_problems(K, min_samples, cond, max_condition)
     if not bound <= max_velocity_error:
         reasons.append(f"velocity error bound {bound:.3g} m/s > {max_velocity_error:.3g} m/s")
     rms_out = np.sqrt(rss / Phi.shape[0])

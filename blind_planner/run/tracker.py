@@ -24,6 +24,7 @@ import numpy as np
 from blind_planner.run.recording import EventLog, TrajectoryWriter, dedupe_consecutive
 from blind_planner.run.results import RunResult
 from blind_planner.scenario.config import Scenario
+from blind_planner.scenario.goals import GoalSchedule
 from blind_planner.views.history import VIEWS_FILE, ViewsLog, abstraction_view, policy_view
 
 METRICS_SCHEMA_VERSION = 1
@@ -98,8 +99,6 @@ class RunTracker:
         # The scenario's goal changes are known before the run, to the cores and to the record alike
         # (scenario.goals): taking them from the planner's status would make the record depend on when
         # a late-matching subscription delivers it.
-        from blind_planner.scenario.goals import GoalSchedule
-
         for scheduled in GoalSchedule.for_scenario(scenario).scheduled:
             self.on_status({"node": "ssp_planner", "level": "ok", "event": "goal_accepted",
                             "stamp_ns": scheduled.effective_ns, "goal": scheduled.goal.tolist(),

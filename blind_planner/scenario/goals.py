@@ -96,16 +96,19 @@ class GoalSchedule:
         # The orchestrator latches the scenario's target stamped 0 on goal_pose: a node that hears it
         # late (after a scheduled change took effect) must not switch back. To return to the target
         # during a run, send it stamped with the sim time it should hold from.
-        schedule._scheduled_keys[schedule._key(scenario.target, 0)] = ScheduledGoal(
-            np.asarray(scenario.target, dtype=float).copy(), 0, 0, False, False)
+        schedule._remember(ScheduledGoal(np.asarray(scenario.target, dtype=float).copy(), 0, 0, False, False))
         return schedule
 
     def schedule(self, goal, stamp_ns: int) -> ScheduledGoal:
         """Queue a goal change known before the run (a scenario's ``goal_changes``), once."""
         item = self.offer(goal, stamp_ns)
         self.scheduled.append(item)
-        self._scheduled_keys[self._key(goal, stamp_ns)] = item
+        self._remember(item)
         return item
+
+    def _remember(self, item: ScheduledGoal) -> None:
+        """A goal_pose message repeating ``item`` (same goal, same requested stamp) is a duplicate."""
+        self._scheduled_keys[self._key(item.goal, item.requested_ns)] = item
 
     @staticmethod
     def _key(goal, stamp_ns: int) -> tuple:
