@@ -40,14 +40,18 @@ def encode_gate_tick(node: str, stamp_ns: int, observed: bool, dropped: bool, po
 
 
 def encode_identification_tick(node: str, stamp_ns: int, observed: bool, abstraction_version: int,
-                               excitation_u, tile: int | None, pose=None) -> String:
+                               excitation_u, tile: int | None, pose=None, tile_model: dict | None = None) -> String:
     """``excitation_u``: the input ``(m,)`` the controller must play to identify the tile, or None;
-    ``pose``: the gate's pose of this step (forwarded from its tick), or None."""
-    return encode_json(TICK_SCHEMA, {
-        "node": node, "stamp_ns": int(stamp_ns), "observed": bool(observed),
-        "abstraction_version": int(abstraction_version),
-        "excitation_u": None if excitation_u is None else [float(v) for v in excitation_u],
-        "tile": None if tile is None else int(tile), "pose": _pose_field(pose)})
+    ``pose``: the gate's pose of this step (forwarded from its tick), or None; ``tile_model`` (real
+    time): the identified model of ``tile`` as a JSON dict (``A``, ``B``, ``c``, ``x_ref``), added
+    only when given."""
+    payload = {"node": node, "stamp_ns": int(stamp_ns), "observed": bool(observed),
+               "abstraction_version": int(abstraction_version),
+               "excitation_u": None if excitation_u is None else [float(v) for v in excitation_u],
+               "tile": None if tile is None else int(tile), "pose": _pose_field(pose)}
+    if tile_model is not None:
+        payload["tile_model"] = tile_model
+    return encode_json(TICK_SCHEMA, payload)
 
 
 def encode_planner_tick(node: str, stamp_ns: int, policy_version: int) -> String:

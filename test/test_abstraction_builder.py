@@ -69,10 +69,11 @@ def test_json_round_trip_is_exact(built):
 
 
 def _blind_time_bounds(margin: float) -> dict[int, float]:
-    """Time bound per facet of the one blind tile of a 1 m blind box, Theta from its west neighbour."""
+    """Time bound per facet of the one blind tile of a 1 m blind box, Theta from its west neighbour, under
+    the paper-like time rule (``risk.blind_time: margin``)."""
     s = Scenario.load("config/ci_small.yaml", ["risk.n_samples=300", "blind_regions=[[[0,1],[0,1]]]",
                                                "start=[-2.5,3.0]", "target=[-2.5,-3.0]",
-                                               f"risk.blind_exit_margin={margin}"])
+                                               f"risk.blind_exit_margin={margin}", "risk.blind_time=margin"])
     b = AbstractionBuilder(s)
     west = b.partition.locate([-0.5, 0.5])
     b.add_identified(west, true_affine_linearisation(s.dynamics(), b.partition.box(west).center))

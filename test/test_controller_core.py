@@ -39,9 +39,17 @@ def test_final_approach_then_done(oracle_world):
     model = a.tiles[a.locate(near)].model
     v = model.velocity(near, out.u)
     assert v @ (np.array(s.target) - near) > 0              # heads for the target
-    done = core.step(DT_NS, np.array(s.target) + 0.05, a, p, None)
+    x_done = np.array(s.target) + 0.05
+    done = core.step(DT_NS, x_done, a, p, None)
     assert done.mode is Mode.DONE
-    assert np.linalg.norm(model.velocity(np.array(s.target) + 0.05, done.u)) < 0.05   # holds position
+    # holds at the goal: the final-approach law, a small velocity back toward the goal (tile kept)
+    v_done = model.velocity(x_done, done.u)
+    assert np.allclose(v_done, core.final_gain * (np.array(s.target) - x_done), atol=1e-6)
+    # control.final_approach: least_squares keeps the earlier hold (zero velocity)
+    old = ControllerCore(Scenario.from_dict(s.data, ["control.final_approach=least_squares"]))
+    old.step(0, near, a, p, None)
+    held = old.step(DT_NS, x_done, a, p, None)
+    assert held.mode is Mode.DONE and np.linalg.norm(model.velocity(x_done, held.u)) < 0.05
 
 
 def _go_blind(core, a, p):

@@ -211,12 +211,14 @@ def test_identifications_over_dropouts_still_fit_the_truth():
     s = Scenario.load("config/ci_small.yaml", [NO_BLIND, "control.max_dropout_steps=3"])
     ident, log = _identify(s, {3, 11, 12}, 20)
     done = [e for r in log for e in r["io"].events if e["event"] == "tile_identified"]
-    assert len(done) == 2 and not any("identification_abandoned" in _names(r["io"].events) for r in log)
-    for e in done:
-        model = ident.builder.models[e["tile"]]
+    # the prior-less one is the bootstrap, handed over as the next one's prior (identification.bootstrap)
+    boot = [e for r in log for e in r["io"].events if e["event"] == "identification_bootstrap"]
+    assert len(done) + len(boot) == 2 and not any("identification_abandoned" in _names(r["io"].events) for r in log)
+    models = [ident.builder.models[e["tile"]] for e in done] + ([ident.bootstrap_model] if boot else [])
+    for model in models:
         truth = true_affine_linearisation(s.dynamics(), model.x_ref)
         # A sample spanning a gap would be off by metres per second; these are ordinary fits.
-        assert np.linalg.norm(model.B - truth.B) < 0.1 and np.linalg.norm(model.c - truth.c) < 0.2, e
+        assert np.linalg.norm(model.B - truth.B) < 0.1 and np.linalg.norm(model.c - truth.c) < 0.2, model
 
 
 # -- closed loop -----------------------------------------------------------------------------------

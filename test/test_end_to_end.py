@@ -138,9 +138,14 @@ def test_a_scheduled_goal_change_is_followed_identically_under_ros(tmp_path):
     ros_events = read_events(tmp_path / "ros" / "events.jsonl")
     assert [(e["event"], e["stamp_ns"]) for e in ros_events if e["event"] != "goal_published"] == [
         (e["event"], e["stamp_ns"]) for e in read_events(tmp_path / "in_process" / "events.jsonl")]
-    # the switch happens at the step of t = 1 s: accepted, refined toward, and replanned for there
-    assert [(e["stamp_ns"], e["goal"]) for e in ros_events if e["event"] in ("goal_accepted", "goal_applied")] == [
-        (1_000_000_000, [-3.0, -2.5])] * 2
+    # the switch happens at the step of t = 1 s: accepted and replanned for there; applied (refined toward)
+    # by identification at the first step from then on with a pose (it waits for one)
+    with ros_csv.open() as f:
+        first_seen = next(round(float(r["t"]) * 1e9) for r in csv.DictReader(f)
+                          if float(r["t"]) >= 1.0 and r["observed"] == "1")
+    assert [(e["event"], e["stamp_ns"], e["goal"]) for e in ros_events
+            if e["event"] in ("goal_accepted", "goal_applied")] == [
+        ("goal_accepted", 1_000_000_000, [-3.0, -2.5]), ("goal_applied", first_seen, [-3.0, -2.5])]
     replans = [e for e in ros_events if e["event"] == "replanned"]
     before = [e for e in replans if e["stamp_ns"] < 1_000_000_000]
     at = [e for e in replans if e["stamp_ns"] == 1_000_000_000]

@@ -4,7 +4,8 @@ import json
 
 import numpy as np
 import pytest
-from scipy.integrate import quad, solve_ivp
+from reference_rollouts import first_exit_by_solve_ivp
+from scipy.integrate import quad
 
 from blind_planner.blind.exit_probability import (
     ExitProbabilities,
@@ -148,26 +149,7 @@ def case():
 
 def _brute_force_first_exit(box, schedule, model, entry, time_cap, t_start=None):
     """solve_ivp period by period (input held), terminal events on every facet."""
-    x = np.array(entry, dtype=float)
-    t = schedule.t0 if t_start is None else t_start
-    t_stop = t + time_cap
-    events = []
-    for f in range(2 * box.n):
-        def ev(t, y, f=f):
-            return box.normals[f] @ y - box.offsets[f]
-        ev.terminal, ev.direction = True, 1
-        events.append(ev)
-    while t < t_stop - 1e-12:
-        u = schedule.input_at(t, hold=True)
-        t_next = min(schedule.t0 + (schedule.step_index(t) + 1) * schedule.dt, t_stop)
-        res = solve_ivp(lambda s, y, u=u: model.velocity(y, u), (t, t_next), x, events=events,
-                        rtol=1e-10, atol=1e-12)
-        for f, te in enumerate(res.t_events):
-            if len(te):
-                return f, float(te[0])
-        x = res.y[:, -1]
-        t = t_next
-    return -1, float("nan")
+    return first_exit_by_solve_ivp(box, schedule, model.velocity, entry, time_cap, t_start)
 
 
 def test_rollout_matches_brute_force_solve_ivp(case):

@@ -223,3 +223,25 @@ def test_with_pose_in_tick_a_tick_without_pose_falls_back_to_the_topic():
     assert [s.pose for s in run(j)] == [[1.0, 2.0]] and j.pose_conflicts == 0
     j.add_tick("gate", P, tick(P, observed=False, pose=None))
     assert [s.pose for s in run(j)] == [None]
+
+
+def test_real_time_joiner_does_not_wait_for_the_named_document():
+    """wait_for_documents=False (real time): the named version when it is in, else the newest held."""
+    j = planner_joiner(wait_for_documents=False)
+    j.add_tick("identification", 0, tick(0, abstraction_version=3))
+    j.add_pose(0, "x0")
+    j.add_document("abstraction", 2, "doc2")
+    (step,) = run(j)                                                 # version 3 not in: version 2 stands in
+    assert step.versions["abstraction"] == 2 and step.documents["abstraction"] == "doc2"
+    j.add_document("abstraction", 3, "doc3")
+    j.add_document("abstraction", 4, "doc4")
+    j.add_tick("identification", P, tick(P, abstraction_version=3))
+    j.add_pose(P, "x1")
+    (step,) = run(j)                                                 # named and in: that one, not the newest
+    assert step.documents["abstraction"] == "doc3"
+    assert j.latest_document("abstraction") == (4, "doc4")
+    lockstep = planner_joiner()
+    lockstep.add_tick("identification", 0, tick(0, abstraction_version=3))
+    lockstep.add_pose(0, "x0")
+    lockstep.add_document("abstraction", 2, "doc2")
+    assert run(lockstep) == []                                       # lockstep waits for version 3

@@ -249,14 +249,19 @@ def test_real_time_mode_wall_speed_and_zero_command_fallback(node_processes, ros
     poses = h.record("ground_truth/pose", PoseStamped)
     applied = h.record(APPLIED_CMD, TwistStamped)
     status = h.record(STATUS, String, STATUS_QOS)
-    assert h.spin_until(lambda: bool(arrivals), 30), "real-time sim did not start without a controller"
+    # step 0 arms the flight: a controller answers it, then falls silent
+    arming = ScriptedController(h, lambda stamp, x: (0.0, 0.0))
+    assert h.spin_until(lambda: 0 in arming.commands, 30), "real-time sim did not publish step 0"
+    arming.answer = False
+    assert h.spin_until(lambda: any(s > PERIOD_NS for _, s in arrivals), 10), "not armed by the step-0 command"
     h.spin_for(3.5)
-    wall, sim_t = np.array(arrivals[10:], dtype=float).T   # skip the first steps (discovery jitter)
+    flying = [(w, s) for w, s in arrivals if s > 0]
+    wall, sim_t = np.array(flying[10:], dtype=float).T   # skip the first steps (discovery jitter)
     ratio = np.polyfit(wall - wall[0], (sim_t - sim_t[0]) * 1e-9, 1)[0]
     assert 0.8 < ratio < 1.15, f"sim/wall speed {ratio:.3f}"
-    assert [s for _, s in arrivals] == sorted({s for _, s in arrivals})   # one clock per step, no waiting/resend
-    assert set(np.diff([s for _, s in arrivals])) == {PERIOD_NS}
-    # no controller: every step applied u = 0 and the drift moved the vehicle
+    assert [s for _, s in flying] == sorted({s for _, s in flying})   # one clock per step, no waiting/resend
+    assert set(np.diff([s for _, s in flying])) == {PERIOD_NS}
+    # controller silent: every step applied u = 0 (or its zero commands) and the drift moved the vehicle
     assert applied and all(twist_to_input(m, 2)[0].tolist() == [0.0, 0.0] for m in applied)
     states = {stamp_to_ns(p.header.stamp): pose_to_state(p, 2)[0] for p in poses}
     ks = sorted(states)[:20]

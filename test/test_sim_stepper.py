@@ -73,9 +73,10 @@ def test_startup_waits_for_peers_then_settles():
     assert st.check_startup(2, 1) == []                               # once
 
 
-def test_real_time_start_needs_no_controller():
+def test_real_time_start_needs_a_controller_to_arm_step_0():
     st, clock = real_time(startup_settle_s=0.0)
-    assert kinds(st.check_startup(1, 0)) == [Started, PublishStep]
+    assert kinds(st.check_startup(1, 0)) == [Waiting]                 # no cmd_vel publisher: not started
+    assert kinds(st.check_startup(1, 1)) == [Started, PublishStep]
 
 
 def test_commands_before_start_are_ignored():
@@ -152,66 +153,83 @@ def test_lockstep_finishes_at_the_final_step_without_integrating_it():
     assert st.on_wall_time() == []                                    # no resend after the end
 
 
+def armed(st: SimStepper, clock) -> float:
+    """Start a real-time stepper and answer step 0 (arming it); returns the wall time of arming."""
+    st.start()
+    assert kinds(st.on_command(0, u(0, 0))) == [ApplyCommand, PublishStep] and st.k == 1
+    return clock.t
+
+
+def test_real_time_arms_on_the_first_command_resending_step_0_until_then():
+    st, clock = real_time()
+    t0 = clock.t
+    assert st.start() == [PublishStep(0, 0, False)]
+    clock.t = t0 + 0.5
+    assert st.on_wall_time() == [] and st.k == 0                      # no wall-clock steps before arming
+    clock.t = t0 + 1.0
+    assert st.on_wall_time() == [PublishStep(0, 0, True)]             # step 0 resent, nothing integrated
+    assert st.on_command(P, u(1, 1)) == [IgnoreCommand(P, IGNORED_NEWER, 0)]
+    actions = st.on_command(0, u(2, 2))                               # armed: step 0 applied, step 1 out
+    assert kinds(actions) == [ApplyCommand, PublishStep] and actions[0].u.tolist() == [2.0, 2.0]
+    assert st.armed and st.deadline_misses == 0
+    clock.t += DT
+    (a, _) = st.on_wall_time()                                        # the grid starts at arming
+    assert a.k == 1 and a.u.tolist() == [2.0, 2.0] and st.deadline_misses == 1   # step 1's command late
+
+
 def test_real_time_ticks_at_the_period():
-    for rtf, expected in ((1.0, 20), (2.0, 40), (0.5, 10)):
+    for rtf, expected in ((1.0, 21), (2.0, 41), (0.5, 11)):
         st, clock = real_time(rtf=rtf)
-        t0 = clock.t
-        st.start()
+        t0 = armed(st, clock)
         assert st.wall_period_s == pytest.approx(DT / rtf)
         step_times = []
         for i in range(1, 1001):                                      # poll every ms for one wall second
             clock.t = t0 + i * 1e-3
             if any(isinstance(a, ApplyCommand) for a in st.on_wall_time()):
                 step_times.append(clock.t)
-        assert st.k == expected == len(step_times)
+        assert st.k == expected == len(step_times) + 1                   # + step 0, applied at arming
         assert np.allclose(np.diff(step_times), DT / rtf, atol=1.5e-3)
         assert step_times[0] <= t0 + DT / rtf + 1e-9 and step_times[0] >= t0 + DT / rtf / 2 - 1e-9
 
 
 def test_real_time_a_late_caller_skips_missed_steps():
     st, clock = real_time()
-    t0 = clock.t
-    st.start()
+    t0 = armed(st, clock)
     clock.t = t0 + DT
     assert kinds(st.on_wall_time()) == [ApplyCommand, PublishStep]
     clock.t = t0 + 4.2 * DT                                           # three ticks late
-    assert kinds(st.on_wall_time()) == [ApplyCommand, PublishStep] and st.k == 2   # one step, not three
+    assert kinds(st.on_wall_time()) == [ApplyCommand, PublishStep] and st.k == 3   # one step, not three
     assert st.on_wall_time() == []
     clock.t = t0 + 5 * DT
-    assert kinds(st.on_wall_time()) == [ApplyCommand, PublishStep] and st.k == 3   # back on the grid
+    assert kinds(st.on_wall_time()) == [ApplyCommand, PublishStep] and st.k == 4   # back on the grid
 
 
 def test_real_time_applies_the_newest_fresh_command_else_zero():
     st, clock = real_time(command_timeout_s=0.1)                      # two steps
-    t0 = clock.t
-    st.start()
+    t0 = armed(st, clock)                                             # step 0 applied; step 1 current
 
     def tick(i: int) -> ApplyCommand:
         clock.t = t0 + i * DT
         return next(a for a in st.on_wall_time() if isinstance(a, ApplyCommand))
 
-    a = tick(1)                                                       # nothing received
-    assert a.stale and a.u.tolist() == [0.0, 0.0] and st.stale_count == 1
     assert st.on_command(P, u(1, 1)) == [StoreCommand(P)]             # for step 1, the current one
     assert st.on_command(2 * P, u(9, 9)) == [IgnoreCommand(2 * P, IGNORED_NEWER, P)]
     assert st.on_command(0, u(7, 7)) == [IgnoreCommand(0, IGNORED_OLDER, P)]   # not newer than the latest
-    a = tick(2)
-    assert not a.stale and a.u.tolist() == [1.0, 1.0]
-    a = tick(3)                                                       # t = 2P, latest stamped P: 1 step old
-    assert not a.stale and a.u.tolist() == [1.0, 1.0]
-    a = tick(4)                                                       # 2 steps = command_timeout_s: still fresh
-    assert not a.stale
-    a = tick(5)                                                       # 3 steps old: stale
-    assert a.stale and a.u.tolist() == [0.0, 0.0] and st.stale_count == 2
+    a = tick(1)
+    assert a.k == 1 and not a.stale and a.u.tolist() == [1.0, 1.0] and st.deadline_misses == 0   # on time
+    a = tick(2)                                                       # t = 2P, latest stamped P: 1 step old
+    assert not a.stale and a.u.tolist() == [1.0, 1.0] and st.deadline_misses == 1   # reused: a miss
+    a = tick(3)                                                       # 2 steps = command_timeout_s: still fresh
+    assert not a.stale and st.deadline_misses == 2
+    a = tick(4)                                                       # 3 steps old: stale
+    assert a.stale and a.u.tolist() == [0.0, 0.0] and st.stale_count == 1
+    assert st.deadline_misses == 3
 
 
 def test_real_time_finishes_when_it_publishes_the_final_step():
     st, clock = real_time(final_step=2)
-    t0 = clock.t
-    st.start()
+    t0 = armed(st, clock)                                             # step 0 applied, step 1 published
     clock.t = t0 + DT
-    assert kinds(st.on_wall_time()) == [ApplyCommand, PublishStep]
-    clock.t = t0 + 2 * DT
     actions = st.on_wall_time()
     assert kinds(actions) == [ApplyCommand, PublishStep, Finish]
     assert actions[1] == PublishStep(2, 2 * P, False) and actions[2] == Finish(2, 2 * P) and st.finished

@@ -95,3 +95,10 @@ def test_grid_mdp_100k():
     mdp, goal = grid_mdp(316, seed=5)
     for method in METHODS:  # sparse LU is cheap on planar graphs: exact evaluation of our policy
         check_against_stormpy(mdp, goal, method=method)
+
+
+@pytest.mark.parametrize("family", ["random", "grid"])
+def test_benchmark_instances(family):
+    # the seed-0 instances of the ssp_stormpy benchmark (tools/bench.py) at its smallest size, 10^3 states
+    mdp, goal = random_mdp(1000, 0) if family == "random" else grid_mdp(32, 0)
+    check_against_stormpy(mdp, goal)

@@ -272,6 +272,10 @@ def test_sweep_on_ci_small_in_process(tmp_path, capsys):
     for r in rows:
         assert r["success"] == "true" and r["result"] == "succeeded", r
         assert float(r["traversal_time_s"]) > 0 and float(r["blind_time_s"]) > 0 and int(r["blind_tiles_entered"]) > 0
+        # the planner's prediction at the start (metrics.json predicted_time_s) fills its column
+        predicted = json.loads((out / r["run_dir"] / "metrics.json").read_text())["predicted_time_s"]
+        assert float(r["predicted_time_s"]) == predicted > 0
+        assert float(r["prediction_error_s"]) == pytest.approx(float(r["traversal_time_s"]) - predicted)
         assert (out / r["run_dir"] / "metrics.json").is_file() and (out / r["run_dir"] / "trajectory.csv").is_file()
         assert int(r["pid"]) != os.getpid()   # each run in a worker process
     assert len({r["pid"] for r in rows}) == 6   # a fresh process per run

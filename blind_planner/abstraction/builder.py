@@ -11,8 +11,10 @@ models (the identification node's algorithm, free of ROS).
   uncertain ones the exploration weight (paper eq. uncertainWeights).
 * Blind tiles: nominal model and vertex inputs by the volume maximisation (paper eq.
   bigOptimization) with the exit margin ``risk.blind_exit_margin``, exit-facet probabilities
-  (rollout of the executed schedule by default, the paper's volume ratio kept alongside), time
-  bound worst case over the certified set (docs/ARCHITECTURE.md §9.8).
+  (rollout of the executed schedule by default, the paper's volume ratio kept alongside), and the
+  time cost T from the same rollouts (``risk.blind_time``: their mean first-exit time by default, or
+  their upper ``risk.time_quantile``, or ``margin``: the worst case over the certified set,
+  docs/ARCHITECTURE.md §4.7, §9.8).
 
 Blind-tile results depend on the tile, the facet and Theta (the nearest identified tile's model and
 its distance). They are cached per (tile, facet) and re-solved only when the nearest identified
@@ -23,6 +25,7 @@ radii (proportional to the distance, eps_c to its square) little.
 
 from __future__ import annotations
 
+import copy
 import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
@@ -87,13 +90,16 @@ def blind_facet_seed(risk_seed: int, tile_id: int, facet: int) -> int:
 class BlindFacetSolution:
     """The cached, neighbour-independent result for one (blind tile, exit facet)."""
 
-    time_bound: float                 # s, worst case over Theta_reach
+    time_bound: float                 # s, the time cost T the planner uses (risk.blind_time)
     model: AffineModel                # nominal model
     vertex_inputs: np.ndarray         # (2^n, m)
     p_facets: np.ndarray              # (2n,) exit probability per facet (estimator in use)
     stuck: float                      # probability of no exit within the rollout's time cap
     p_paper: np.ndarray               # (2n,) the paper's volume-ratio estimate
     log_volume_ratio: float
+    worst_case_time: float = float("nan")   # s, width / worst-case exit speed over Theta_reach (§9.8)
+    expected_time: float = float("nan")     # s, mean first-exit time of the rollouts of the played schedule
+    quantile_time: float = float("nan")     # s, their upper risk.time_quantile
 
 
 @dataclass
@@ -106,6 +112,36 @@ class BuildStats:
     identified_tiles: int = 0
     predicted_tiles: int = 0
     details: dict = field(default_factory=dict)
+
+
+def _same_tile(source: Abstraction | None, info: TileInfo) -> TileInfo | None:
+    """The tile of ``source`` with ``info``'s id, box and kind (blind or not, unidentified), or None."""
+    prev = None if source is None else source.tiles.get(info.tile_id)
+    if prev is None or prev.blind != info.blind or prev.model is not None or not (
+            np.array_equal(prev.box.lo, info.box.lo) and np.array_equal(prev.box.hi, info.box.hi)):
+        return None
+    return prev
+
+
+def _copy_blind_actions(info: TileInfo, source: Abstraction | None, tiles: dict[int, TileInfo]) -> bool:
+    """Give ``info`` the blind actions of the same tile in ``source`` whose outcomes all name tiles of
+    ``tiles`` or FAILURE; True if any were copied."""
+    prev = _same_tile(source, info)
+    if prev is None:
+        return False
+    info.blind_actions = [b for b in prev.blind_actions
+                          if b.successor in tiles and all(k == FAILURE or k in tiles for k in b.outcomes)]
+    return bool(info.blind_actions)
+
+
+def _copy_predicted(info: TileInfo, source: Abstraction | None, tiles: dict[int, TileInfo]) -> bool:
+    """Give an unidentified observed tile the actions and labels of the same tile in ``source`` when
+    every successor is still a tile; True if copied."""
+    prev = _same_tile(source, info)
+    if prev is None or any(a.successor not in tiles for a in prev.observed_actions):
+        return False
+    info.observed_actions, info.facet_labels = list(prev.observed_actions), list(prev.facet_labels)
+    return True
 
 
 class AbstractionBuilder:
@@ -224,7 +260,32 @@ class AbstractionBuilder:
         return [predicted_model_set(m, center, self.L_df, self.L_g) for _, m in sorted(self.models.items())]
 
     # ------------------------------------------------------------------ build
-    def build(self, stamp_ns: int = 0) -> Abstraction:
+    def snapshot(self) -> AbstractionBuilder:
+        """A copy whose :meth:`build` gives the abstraction this builder would build now, as the next
+        version, while this one goes on changing (real time: built on a worker thread,
+        docs/ARCHITECTURE.md §3 "Real time").
+
+        The partition is copied and the model and error tables too (models themselves are never
+        mutated); the blind-facet cache is shared, so only one thread may build at a time.
+        """
+        snap = copy.copy(self)
+        snap.partition = copy.deepcopy(self.partition)
+        snap.models, snap.errors = dict(self.models), dict(self.errors)
+        snap.target = np.array(self.target, dtype=float)
+        self.version += 1          # the snapshot's build takes this version number
+        return snap
+
+    def build(self, stamp_ns: int = 0, solve_blind: bool = True, blind_from: Abstraction | None = None) -> Abstraction:
+        """The abstraction of the current partition and models, as the next version.
+
+        ``solve_blind`` False (real time's quick build, docs/ARCHITECTURE.md §3 "Real time"): only
+        the identified tiles (and unidentified tiles new since ``blind_from``, the newest fully built
+        abstraction) are computed. The other unidentified tiles keep their actions from
+        ``blind_from`` (same id and box, successors still tiles), and its blind tiles their blind
+        actions whose outcomes all name current tiles (none otherwise, until the full build that
+        follows). The Lipschitz predictions and blind solutions are thus those of the models the full
+        build had: stale by up to one full build.
+        """
         t0 = time.perf_counter()
         self.version += 1
         p = self.partition
@@ -233,6 +294,10 @@ class AbstractionBuilder:
         stats = BuildStats()
         ident = [t for t in ids if not infos[t].blind and t in self.models]
         pred = [t for t in ids if not infos[t].blind and t not in self.models]
+        if not solve_blind:   # quick build: unidentified tiles as in the newest full build where unchanged
+            copied = {t for t in pred if _copy_predicted(infos[t], blind_from, infos)}
+            pred = [t for t in pred if t not in copied]
+            stats.details["predicted_copied"] = len(copied)
         blind = [t for t in ids if infos[t].blind]
         labels: dict[int, list[str]] = {}
         exit_time: dict[int, np.ndarray] = {}
@@ -291,8 +356,12 @@ class AbstractionBuilder:
                 infos[t].observed_actions.append(ObservedAction(k, nb, label, cost, vc))
         for t in ident + pred:
             infos[t].facet_labels = labels[t]
-        for t in blind:
-            self._blind_tile(infos[t], stats)
+        if solve_blind:
+            for t in blind:
+                self._blind_tile(infos[t], stats)
+        else:
+            stats.details["blind_copied"] = sum(_copy_blind_actions(infos[t], blind_from, infos) for t in blind)
+            stats.details["blind_pending"] = len(blind)
         stats.wall_time_s = time.perf_counter() - t0
         self.stats = stats
         target_tile = p.locate(self.target)
@@ -407,7 +476,8 @@ class AbstractionBuilder:
             outcomes = self._facet_outcomes(info.tile_id, solved.p_facets, solved.stuck)
             paper = self._facet_outcomes(info.tile_id, solved.p_paper)
             info.blind_actions.append(BlindAction(k, intended, solved.time_bound, solved.model, solved.vertex_inputs,
-                                                  outcomes, paper, solved.log_volume_ratio))
+                                                  outcomes, paper, solved.log_volume_ratio, solved.worst_case_time,
+                                                  solved.expected_time, solved.quantile_time))
         info.facet_labels = labels
 
     @staticmethod
@@ -423,7 +493,7 @@ class AbstractionBuilder:
                   np.array([theta.eps_A, theta.eps_B, theta.eps_c, self.side_margin, self.blind_exit_margin, self.dt],
                            dtype=float))
         head = repr((int(tile_id), int(k), self.blind_method, self.estimator, self.n_samples, self.risk_seed,
-                     self.robust_schedule))
+                     self.robust_schedule, *self._blind_time_rule()))
         return head.encode() + b"".join(np.ascontiguousarray(a, dtype=float).tobytes() for a in arrays)
 
     def _solve_blind_facet(self, tile_id: int, box: Box, k: int, theta: ModelSet) -> BlindFacetSolution | None:
@@ -446,21 +516,35 @@ class AbstractionBuilder:
                                    side_margin=self.side_margin, exit_margin=self.blind_exit_margin)
         if not sol.admissible:
             return None
-        T = worst_case_exit_time(box, k, sol)
-        if not np.isfinite(T):
+        T_worst = worst_case_exit_time(box, k, sol)
+        if not np.isfinite(T_worst):
             return None
+        rule, q = self._blind_time_rule()
         seed = blind_facet_seed(self.risk_seed, tile_id, k)
         paper = exit_probability.paper_exit_probabilities(box, sol.vertex_inputs, theta, n_samples=self.n_samples,
                                                           seed=seed)
-        if self.estimator == "paper":
-            p_facets, stuck = paper.p, 0.0
-        else:
+        roll = None
+        if self.estimator != "paper" or rule != "margin":
+            # One set of rollouts of the schedule the controller plays gives the probabilities and the times.
             roll = exit_probability.tile_rollout_probabilities(box, k, sol, theta, self.dt,
                                                                n_samples=self.n_samples, seed=seed,
                                                                robust=self.robust_schedule, input_box=self.input_box)
+        if self.estimator == "paper":
+            p_facets, stuck = paper.p, 0.0
+        else:
             p_facets, stuck = roll.p, roll.stuck
+        t_mean = roll.mean_exit_time if roll is not None else float("nan")
+        t_q = roll.exit_time_quantile(q) if roll is not None else float("nan")
+        T = {"margin": T_worst, "mean": t_mean, "quantile": t_q}[rule]
+        if not np.isfinite(T):   # no rollout sample leaves the tile: the action cannot be timed
+            return None
         return BlindFacetSolution(float(T), sol.model, sol.vertex_inputs, np.asarray(p_facets, dtype=float),
-                                  float(stuck), np.asarray(paper.p, dtype=float), float(sol.log_volume_ratio))
+                                  float(stuck), np.asarray(paper.p, dtype=float), float(sol.log_volume_ratio),
+                                  float(T_worst), float(t_mean), float(t_q))
+
+    def _blind_time_rule(self) -> tuple[str, float]:
+        """``(risk.blind_time, risk.time_quantile)``: which time is a blind action's cost T (§4.7)."""
+        return str(self.s["risk.blind_time"]), float(self.s["risk.time_quantile"])
 
     def _facet_outcomes(self, tile_id: int, p_facets, stuck: float = 0.0) -> dict:
         """Facet probabilities -> successor tiles (split by shared area when a facet faces several);

@@ -27,6 +27,11 @@ FAILURE = "failure"
 CERTIFIED, UNCERTAIN, EXCLUDED, BOUNDARY = "certified", "uncertain", "excluded", "boundary"
 
 
+def _finite_or_none(v: float | None) -> float | None:
+    """``v`` as a float for JSON, or None when it is missing or not finite (documents are finite JSON)."""
+    return None if v is None or not np.isfinite(v) else float(v)
+
+
 @dataclass
 class ObservedAction:
     """A deterministic transition of an observed tile (paper §IV-B, Remark 1)."""
@@ -54,12 +59,18 @@ class BlindAction:
 
     facet: int
     successor: int                  # intended successor tile
-    time_bound: float               # s, worst case over the certified set (docs/ARCHITECTURE.md §9.8)
+    time_bound: float               # s, the time cost T the planner uses (risk.blind_time, docs/ARCHITECTURE.md §4.7)
     nominal: AffineModel
     vertex_inputs: np.ndarray       # (2^n, m)
     outcomes: dict                  # successor tile id (int) or FAILURE -> probability (sums to 1)
     paper_outcomes: dict | None = None   # the paper's volume-ratio estimate, for comparison
     log_volume_ratio: float = 0.0
+    #: s, width / worst-case exit speed over the certified set (docs/ARCHITECTURE.md §9.8; NaN: unknown)
+    worst_case_time: float = float("nan")
+    #: s, mean and upper risk.time_quantile of the first-exit times of the rollouts of the played schedule
+    #: (NaN when no rollout was run: risk.estimator paper with risk.blind_time margin)
+    expected_time: float = float("nan")
+    quantile_time: float = float("nan")
 
     def to_dict(self) -> dict:
         def enc(o: dict | None):
@@ -67,15 +78,23 @@ class BlindAction:
         return {"facet": self.facet, "successor": self.successor, "time_bound": float(self.time_bound),
                 "nominal": self.nominal.to_dict(), "vertex_inputs": np.asarray(self.vertex_inputs).tolist(),
                 "outcomes": enc(self.outcomes), "paper_outcomes": enc(self.paper_outcomes),
-                "log_volume_ratio": float(self.log_volume_ratio)}
+                "log_volume_ratio": float(self.log_volume_ratio),
+                "worst_case_time": _finite_or_none(self.worst_case_time),
+                "expected_time": _finite_or_none(self.expected_time),
+                "quantile_time": _finite_or_none(self.quantile_time)}
 
     @classmethod
     def from_dict(cls, d: dict) -> BlindAction:
         def dec(o: dict | None):
             return None if o is None else {(k if k == FAILURE else int(k)): float(v) for k, v in o.items()}
+
+        def time(key: str) -> float:
+            v = d.get(key)
+            return float("nan") if v is None else float(v)
         return cls(int(d["facet"]), int(d["successor"]), float(d["time_bound"]), AffineModel.from_dict(d["nominal"]),
                    np.asarray(d["vertex_inputs"], dtype=float), dec(d["outcomes"]), dec(d.get("paper_outcomes")),
-                   float(d.get("log_volume_ratio", 0.0)))
+                   float(d.get("log_volume_ratio", 0.0)), time("worst_case_time"), time("expected_time"),
+                   time("quantile_time"))
 
 
 @dataclass
@@ -158,6 +177,13 @@ class Policy:
     route: list[int]                          # nominal tile sequence from start_tile to the target
     lam: float = 1.0
     goal: list[float] | None = None           # the goal this policy leads to (None: the scenario target)
+    #: probability that the policy reaches the goal tile, not FAILURE, from start_tile (docs/ARCHITECTURE.md §4.8)
+    success_probability: float | None = None
+    #: expected time (s) from start_tile to a terminal under the time cost (lambda and failure_cost left out, §4.8)
+    expected_time_s: float | None = None
+    #: the blind actions the policy may take whose boundary exits carry its failure probability, largest
+    #: share first: {"tile", "facet", "successor", "p_failure" (FAILURE outcome when taken), "share"}
+    risky_actions: list[dict] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return {"version": self.version, "abstraction_version": self.abstraction_version, "stamp_ns": self.stamp_ns,
@@ -165,15 +191,26 @@ class Policy:
                 "actions": {str(k): [int(f), int(s)] for k, (f, s) in sorted(self.actions.items())},
                 "values": {str(k): (None if not np.isfinite(v) else float(v)) for k, v in sorted(self.values.items())},
                 "route": [int(r) for r in self.route],
-                "goal": None if self.goal is None else [float(v) for v in self.goal]}
+                "goal": None if self.goal is None else [float(v) for v in self.goal],
+                "success_probability": _finite_or_none(self.success_probability),
+                "expected_time_s": _finite_or_none(self.expected_time_s),
+                "risky_actions": [{"tile": int(r["tile"]), "facet": int(r["facet"]), "successor": int(r["successor"]),
+                                   "p_failure": float(r["p_failure"]), "share": float(r["share"])}
+                                  for r in self.risky_actions]}
 
     @classmethod
     def from_dict(cls, d: dict) -> Policy:
+        def opt(key: str) -> float | None:
+            return None if d.get(key) is None else float(d[key])
         return cls(int(d["version"]), int(d["abstraction_version"]), int(d["stamp_ns"]), int(d["start_tile"]),
                    {int(k): (int(v[0]), int(v[1])) for k, v in d["actions"].items()},
                    {int(k): (float("inf") if v is None else float(v)) for k, v in d["values"].items()},
                    [int(r) for r in d["route"]], float(d.get("lambda", 1.0)),
-                   None if d.get("goal") is None else [float(v) for v in d["goal"]])
+                   None if d.get("goal") is None else [float(v) for v in d["goal"]],
+                   opt("success_probability"), opt("expected_time_s"),
+                   [{"tile": int(r["tile"]), "facet": int(r["facet"]), "successor": int(r["successor"]),
+                     "p_failure": float(r["p_failure"]), "share": float(r["share"])}
+                    for r in d.get("risky_actions", [])])
 
 
 #: What ``from_dict`` raises on a structurally wrong document (missing keys, wrong types or shapes).

@@ -54,7 +54,12 @@ class ExitProbabilities:
     ``raw`` ``(2n,)``: sample fractions before any renormalisation; ``ci_halfwidth`` ``(2n,)``: 95 %
     Wilson half-width of ``p``; ``stuck``: fraction of rollout samples that exit no facet before the
     time cap (0 for the paper's estimator, whose uncertified mass is ``1 - sum(raw)``);
-    ``renormalised``: whether ``p = raw / sum(raw)``.
+    ``renormalised``: whether ``p = raw / sum(raw)``; ``exit_times``: sorted times (s, from the
+    rollout's start) at which the samples that leave the tile within the time cap cross their first
+    facet, any facet (None for the paper's estimator, which plays no schedule). They give the blind
+    action's time cost (docs/ARCHITECTURE.md §4.7, §9.8): :attr:`mean_exit_time` and
+    :meth:`exit_time_quantile`, both conditional on leaving (the stuck mass stays in the tile, a
+    self-loop of the transition system that charges the time again).
     """
 
     p: np.ndarray
@@ -64,6 +69,24 @@ class ExitProbabilities:
     stuck: float = 0.0
     method: str = "paper"
     renormalised: bool = False
+    exit_times: np.ndarray | None = None
+
+    @property
+    def mean_exit_time(self) -> float:
+        """Mean first-exit time (s) of the samples that leave within the time cap; NaN if none does."""
+        if self.exit_times is None or not len(self.exit_times):
+            return float("nan")
+        return float(np.mean(self.exit_times))
+
+    def exit_time_quantile(self, q: float) -> float:
+        """Upper ``q``-quantile (s) of the first-exit times of the samples that leave: the smallest
+        sampled time with at least a fraction ``q`` of them at or below it (an order statistic,
+        ``numpy.quantile(..., method="inverted_cdf")``); NaN if no sample leaves."""
+        if not 0.0 < float(q) <= 1.0:
+            raise ValueError(f"exit_time_quantile: q must be in (0, 1], got {q}")
+        if self.exit_times is None or not len(self.exit_times):
+            return float("nan")
+        return float(np.quantile(self.exit_times, float(q), method="inverted_cdf"))
 
     @property
     def uncertified(self) -> float:
@@ -73,13 +96,15 @@ class ExitProbabilities:
     def to_dict(self) -> dict:
         return {"p": self.p.tolist(), "ci_halfwidth": self.ci_halfwidth.tolist(), "raw": self.raw.tolist(),
                 "n_samples": int(self.n_samples), "stuck": float(self.stuck), "method": self.method,
-                "renormalised": bool(self.renormalised)}
+                "renormalised": bool(self.renormalised),
+                "exit_times": None if self.exit_times is None else np.asarray(self.exit_times).tolist()}
 
     @classmethod
     def from_dict(cls, d: dict) -> ExitProbabilities:
         return cls(np.array(d["p"], dtype=float), np.array(d["ci_halfwidth"], dtype=float),
                    np.array(d["raw"], dtype=float), int(d["n_samples"]), float(d.get("stuck", 0.0)),
-                   d.get("method", "paper"), bool(d.get("renormalised", False)))
+                   d.get("method", "paper"), bool(d.get("renormalised", False)),
+                   None if d.get("exit_times") is None else np.array(d["exit_times"], dtype=float))
 
 
 def wilson_halfwidth(counts, n: int, z: float = Z95) -> np.ndarray:
@@ -542,12 +567,14 @@ def rollout_exit_probabilities(
     rng = np.random.default_rng(seed)
     A, B, c = sample_model_set(theta, n_samples, rng)
     field_fn = _remainder_field(rng, n_samples, box.n, box.size, float(remainder)) if remainder > 0 else None
-    labels, _, _ = rollout_first_exit(box, schedule, A, B, c, theta.center.x_ref, entry_state, t_start,
-                                      time_cap, substeps, field_fn, tail)
+    labels, times, _ = rollout_first_exit(box, schedule, A, B, c, theta.center.x_ref, entry_state, t_start,
+                                          time_cap, substeps, field_fn, tail)
     counts = np.array([np.sum(labels == k) for k in range(2 * box.n)])
     raw = counts / n_samples
     stuck = float(np.mean(labels < 0))
-    return ExitProbabilities(raw.copy(), wilson_halfwidth(counts, n_samples), raw, n_samples, stuck, "rollout", False)
+    t_s = schedule.t0 if t_start is None else float(t_start)
+    return ExitProbabilities(raw.copy(), wilson_halfwidth(counts, n_samples), raw, n_samples, stuck, "rollout", False,
+                             np.sort(times[labels >= 0] - t_s))
 
 
 def default_entry_states(box: Box, exit_facet: int, inset: float = 1e-9) -> np.ndarray:
@@ -580,8 +607,9 @@ def tile_rollout_probabilities(
     ``input_box`` if given). ``entry_states`` ``(E, n)`` default to
     :func:`default_entry_states` (a blind tile's action does not know where its path will enter);
     the samples are split evenly over them (seeded per entry) and the counts pooled, so ``p`` is the
-    average over entries. ``batched`` (default) rolls every entry's samples out in one time loop
-    (:func:`rollout_first_exit_entries`, same counts as one rollout per entry; not with a
+    average over entries; ``exit_times`` pools the first-exit times from every entry the same way (the
+    blind action's time cost, docs/ARCHITECTURE.md §4.7). ``batched`` (default) rolls every entry's
+    samples out in one time loop (:func:`rollout_first_exit_entries`, same counts as one rollout per entry; not with a
     ``remainder`` field). Raises ValueError for an inadmissible solution.
     """
     if not getattr(solution, "admissible", False) or solution.model is None:
@@ -596,13 +624,15 @@ def tile_rollout_probabilities(
     # The robust inputs depend on the leg only: chosen once, not once per entry (same schedules).
     legs = robust_legs([leg], input_box) if robust else [leg]
     schedules = [build_schedule(entry, legs, dt, max_time) for entry in entries]
+    exit_times = []   # per entry: first-exit times from the entry (the schedule's t0) of the samples that leave
     if batched and remainder <= 0:
         samples = [sample_model_set(theta, per, np.random.default_rng(int(s))) for s in seeds]
         results = rollout_first_exit_entries(box, schedules, samples, theta.center.x_ref, entries, substeps)
-        for labels, _, _ in results:
+        for (labels, times, _), schedule in zip(results, schedules):
             counts += np.rint(np.array([np.sum(labels == k) for k in range(2 * box.n)]) / per * per)
             n_stuck += float(np.mean(labels < 0)) * per   # as the per-entry path accumulates it
             total += per
+            exit_times.append(times[labels >= 0] - schedule.t0)
     else:
         for entry, s, schedule in zip(entries, seeds, schedules):
             r = rollout_exit_probabilities(box, schedule, theta, entry, per, int(s), substeps=substeps,
@@ -610,6 +640,7 @@ def tile_rollout_probabilities(
             counts += np.rint(r.raw * per)
             n_stuck += r.stuck * per
             total += per
+            exit_times.append(r.exit_times)
     raw = counts / total
     return ExitProbabilities(raw.copy(), wilson_halfwidth(counts, total), raw, total, float(n_stuck / total),
-                             "rollout_robust" if robust else "rollout", False)
+                             "rollout_robust" if robust else "rollout", False, np.sort(np.concatenate(exit_times)))

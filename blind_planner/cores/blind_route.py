@@ -3,6 +3,10 @@
 Starting in the blind tile that contains the entry state, follow the policy's intended successors
 through blind tiles until the first observed tile (paper: ``a_k = pi*(v_k), v_{k+1} = tau(v_k,
 a_k)`` until ``v_K in V_obs``) and hand the legs to :func:`open_loop.build_schedule`.
+
+RECOVER (a schedule ran out while still blind, docs/ARCHITECTURE.md §4.9) starts the fresh schedule
+in :func:`recovery_blind_tile`: the blind tile holding the dead-reckoned state, or, when dead
+reckoning puts the state in sight although no pose came, the blind tile nearest to it.
 """
 
 from __future__ import annotations
@@ -31,14 +35,37 @@ def first_blind_tile(entry_state, abstraction: Abstraction, policy: Policy, last
     return None
 
 
-def nominal_blind_legs(entry_state, abstraction: Abstraction, policy: Policy, last_observed_tile=None):
-    """``(legs, final_observed_tile)`` for the blind sequence starting at :func:`first_blind_tile`.
+def recovery_blind_tile(state, abstraction: Abstraction) -> int | None:
+    """The blind tile a RECOVER schedule starts in: the one containing the dead-reckoned ``state``,
+    else (the state is predicted in sight, or outside every tile, yet no pose came) the blind tile
+    whose box is nearest to it (Euclidean point-box distance, ties to the lowest id); None without
+    blind tiles. The schedule's entry is ``state`` clipped into that box, so it is the state itself
+    whenever the state lies in a blind tile."""
+    x = np.asarray(state, dtype=float)
+    tile = abstraction.locate(x)
+    if tile is not None and abstraction.tiles[tile].blind:
+        return tile
+    best, best_d = None, np.inf
+    for tid in sorted(abstraction.tiles):
+        info = abstraction.tiles[tid]
+        if info.blind:
+            d = float(np.linalg.norm(x - np.clip(x, info.box.lo, info.box.hi)))
+            if d < best_d:
+                best, best_d = tid, d
+    return best
+
+
+def nominal_blind_legs(entry_state, abstraction: Abstraction, policy: Policy, last_observed_tile=None,
+                       start_tile=None):
+    """``(legs, final_observed_tile)`` for the blind sequence starting at ``start_tile`` (default
+    :func:`first_blind_tile`).
 
     Returns ``([], None)`` when there is no blind tile to start in or no usable policy action.
     """
     from blind_planner.blind.schedule import Leg
 
-    tile = first_blind_tile(entry_state, abstraction, policy, last_observed_tile)
+    tile = first_blind_tile(entry_state, abstraction, policy, last_observed_tile) if start_tile is None \
+        else start_tile
     legs = []
     seen = set()
     while tile is not None and abstraction.tiles[tile].blind and tile not in seen and len(legs) < MAX_LEGS:
@@ -60,12 +87,19 @@ def nominal_blind_legs(entry_state, abstraction: Abstraction, policy: Policy, la
 
 
 def build_blind_schedule(entry_state, abstraction: Abstraction, policy: Policy, dt: float, robust: bool = True,
-                         max_time: float = MAX_SCHEDULE_TIME_S, input_box=None, last_observed_tile=None):
-    """``(OpenLoopSchedule, expected first observed tile)`` or None when no blind sequence applies."""
+                         max_time: float = MAX_SCHEDULE_TIME_S, input_box=None, last_observed_tile=None,
+                         recover: bool = False):
+    """``(OpenLoopSchedule, expected first observed tile)`` or None when no blind sequence applies.
+
+    ``recover``: start in :func:`recovery_blind_tile` of ``entry_state`` (RECOVER) instead of
+    :func:`first_blind_tile` (the first blind step)."""
     from blind_planner.blind.schedule import build_schedule
 
     entry_state = np.asarray(entry_state, dtype=float)
-    legs, final_tile = nominal_blind_legs(entry_state, abstraction, policy, last_observed_tile)
+    start = recovery_blind_tile(entry_state, abstraction) if recover else None
+    if recover and start is None:
+        return None
+    legs, final_tile = nominal_blind_legs(entry_state, abstraction, policy, last_observed_tile, start)
     if not legs:
         return None
     # The entry state may sit outside the first blind box (it was predicted one step ahead).

@@ -28,15 +28,17 @@ state.
 from __future__ import annotations
 
 import enum
+import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import lsq_linear
+from scipy.optimize import linprog, lsq_linear
 
 from blind_planner.abstraction.document import Abstraction, Policy
 from blind_planner.cores.dead_reckoning import DropoutTracker
 from blind_planner.geometry.boxes import Box, interpolate_vertex_values
 from blind_planner.models.affine import AffineModel
+from blind_planner.reach.facet import tile_remainder
 from blind_planner.scenario.config import Scenario
 
 #: Gain (1/s) of the final approach: the input makes the identified model's ``xdot`` closest to
@@ -77,6 +79,72 @@ def bounded_least_squares_input(model: AffineModel, x, desired_xdot, input_box: 
     return np.clip(res.x, input_box.lo, input_box.hi)
 
 
+def _least_squares_with_inequalities(M: np.ndarray, r: np.ndarray, C: np.ndarray, e: np.ndarray,
+                                     tol: float = 1e-9) -> np.ndarray | None:
+    """``argmin ||M u - r||^2`` subject to ``C u <= e`` (tiny convex QP), or None if infeasible.
+
+    Exact by active-set enumeration: the optimum solves the equality-constrained problem on some set of
+    at most ``m`` linearly independent active rows, so the best feasible solution over every such set is
+    it (``m + 2n`` rows: 37 sets for m = n = 2). A ridge of 1e-12 of ``M^T M``'s trace keeps it strictly
+    convex when ``M`` is rank deficient. Deterministic (first best in enumeration order).
+    """
+    m = M.shape[1]
+    P = M.T @ M
+    P = P + (1e-12 * max(float(np.trace(P)), 1.0)) * np.eye(m)
+    q = M.T @ r
+    best, best_val = None, np.inf
+    for k in range(m + 1):
+        for rows in itertools.combinations(range(C.shape[0]), k):
+            Cs = C[list(rows)]
+            K = np.block([[P, Cs.T], [Cs, np.zeros((k, k))]])
+            try:
+                sol = np.linalg.solve(K, np.concatenate([q, e[list(rows)]]))
+            except np.linalg.LinAlgError:
+                continue
+            u = sol[:m]
+            if not np.all(np.isfinite(u)) or np.any(C @ u > e + tol * (1.0 + np.abs(e))):
+                continue
+            val = float(u @ P @ u - 2.0 * q @ u)
+            if best is None or val < best_val - 1e-12 * (1.0 + abs(best_val)):
+                best, best_val = u, val
+    return best
+
+
+def tile_invariant_input(model: AffineModel, x, desired_xdot, input_box: Box, tile: Box, dt: float,
+                         margin: float = 0.0) -> tuple[np.ndarray, float]:
+    """Input closest (least squares, as :func:`bounded_least_squares_input`) to ``desired_xdot`` under
+    ``model`` that keeps the next state in ``tile`` shrunk by ``margin`` (docs/ARCHITECTURE.md §4.9).
+
+    The next state is the model's one-period prediction ``x + dt (A (x - x_ref) + B u + c)``, affine in
+    ``u``, so the invariance is ``2n`` linear rows next to the input box. Saturation: where no input
+    keeps the shrunk tile (the drift beyond the authority, or the state already in the margin band), a
+    linear program first finds the smallest violation ``t*`` of those rows over the input box, and the
+    least squares then holds them relaxed by ``t*``: the input that leaves the tile least, then the one
+    closest to the desired velocity. Returns ``(u, t*)`` (``t*`` in m, 0 when the tile is kept).
+    """
+    x = np.asarray(x, dtype=float)
+    drift = model.drift(x)
+    lo, hi = tile.lo + margin, tile.hi - margin
+    n, m = model.n, model.m
+    DB = dt * model.B
+    base = x + dt * drift                      # next state at u = 0
+    # Invariance rows: DB u <= hi - base, -DB u <= base - lo (each relaxed by t below).
+    G = np.vstack([DB, -DB])
+    g = np.concatenate([hi - base, base - lo])
+    lp = linprog(np.r_[np.zeros(m), 1.0], A_ub=np.hstack([G, -np.ones((2 * n, 1))]), b_ub=g,
+                 bounds=[(lo_j, hi_j) for lo_j, hi_j in zip(input_box.lo, input_box.hi)] + [(0.0, None)],
+                 method="highs")
+    if lp.status != 0:
+        return bounded_least_squares_input(model, x, desired_xdot, input_box), float("inf")
+    t_star = float(lp.x[-1])
+    C = np.vstack([G, np.eye(m), -np.eye(m)])
+    e = np.concatenate([g + t_star + 1e-9, input_box.hi, -input_box.lo])
+    u = _least_squares_with_inequalities(model.B, np.asarray(desired_xdot, dtype=float) - drift, C, e)
+    if u is None:   # numerically on the edge: the LP's own input satisfies every row
+        u = lp.x[:m]
+    return np.clip(u, input_box.lo, input_box.hi), t_star
+
+
 class ControllerCore:
     """Stateful per-step controller; deterministic given the same inputs."""
 
@@ -89,6 +157,8 @@ class ControllerCore:
         self.watchdog_s = float(scenario["control.blind_watchdog_s"])
         self.schedule_kind = scenario["risk.schedule"]
         self.final_gain = final_gain
+        self.final_approach = scenario["control.final_approach"]
+        self.lipschitz = (float(scenario["lipschitz.L_df"]), float(scenario["lipschitz.L_g"]))
         self.mode = Mode.HOLD
         self.last_x: np.ndarray | None = None
         self.last_u = np.zeros(scenario.m)
@@ -103,19 +173,40 @@ class ControllerCore:
         self.dropouts = DropoutTracker(int(scenario["control.max_dropout_steps"]), self.dt)
 
     # -- helpers -------------------------------------------------------------------------------
-    def _hold(self, model: AffineModel | None, x) -> np.ndarray:
+    def _hold(self, model: AffineModel | None, x, goal=None, box: Box | None = None) -> np.ndarray:
+        """Hold position: zero velocity under ``model``; with the goal and its tile's ``box`` (DONE) the
+        final-approach law, which keeps pulling to the goal inside the tile rather than letting the
+        model's error drift the robot off."""
         if model is None or x is None:
             return np.zeros(self.scenario.m)
+        if goal is not None and box is not None and self.final_approach == "tile_invariant":
+            return self._final_approach(model, x, goal, box)
         return bounded_least_squares_input(model, x, np.zeros(self.scenario.n), self.input_box)
 
-    def _final_approach(self, model: AffineModel, x, goal) -> np.ndarray:
+    def _final_approach(self, model: AffineModel, x, goal, box: Box | None = None) -> np.ndarray:
+        """Input toward ``xdot = gain (goal - x)`` under the target tile's model (paper §II-C has no final
+        approach; docs/ARCHITECTURE.md §4.9). ``control.final_approach: tile_invariant`` with the tile's
+        ``box``: the next state stays in the tile (:func:`tile_invariant_input`), by a margin of one period
+        of the within-tile remainder (the model's worst error there, docs/ARCHITECTURE.md §9.3), so a goal
+        at the edge of the control authority is approached with the input saturated along the slow axis
+        instead of sliding out along the other; ``least_squares`` (or no box): the input box only."""
         desired = self.final_gain * (goal - x)
-        return bounded_least_squares_input(model, x, desired, self.input_box)
+        if self.final_approach != "tile_invariant" or box is None:
+            return bounded_least_squares_input(model, x, desired, self.input_box)
+        return tile_invariant_input(model, x, desired, self.input_box, box, self.dt, self._invariance_margin(box))[0]
 
-    def _start_schedule(self, t_ns: int, entry_state: np.ndarray, abstraction: Abstraction, policy: Policy) -> bool:
+    def _invariance_margin(self, box: Box) -> float:
+        """One period of the within-tile remainder (m), at most a quarter of the tile's shortest side."""
+        rem = float(tile_remainder(box.lo[None], box.hi[None], box.center[None], self.input_box, *self.lipschitz)[0])
+        return min(self.dt * rem, 0.25 * float(np.min(box.size)))
+
+    def _start_schedule(self, t_ns: int, entry_state: np.ndarray, abstraction: Abstraction, policy: Policy,
+                        recover: bool = False) -> bool:
+        """Build and arm the open-loop schedule from ``entry_state``; ``recover``: start in the blind tile
+        holding the dead-reckoned state (``cores.blind_route.recovery_blind_tile``), not the route's first."""
         from blind_planner.cores.blind_route import build_blind_schedule
         plan = build_blind_schedule(entry_state, abstraction, policy, self.dt, robust=self.schedule_kind == "robust",
-                                    input_box=self.input_box, last_observed_tile=self.last_tile)
+                                    input_box=self.input_box, last_observed_tile=self.last_tile, recover=recover)
         if plan is None:
             self.schedule = None
             return False
@@ -127,7 +218,10 @@ class ControllerCore:
 
     # -- the step ------------------------------------------------------------------------------
     def step(self, t_ns: int, x: np.ndarray | None, abstraction: Abstraction | None, policy: Policy | None,
-             excitation_u: np.ndarray | None) -> ControlOutput:
+             excitation_u: np.ndarray | None, tile_model: AffineModel | None = None) -> ControlOutput:
+        """One control step. ``tile_model`` (real time only): the identification's model of the tile the
+        robot is in, when the abstraction does not have it yet; the controller keeps station with it
+        (``HOLD``) until the abstraction and the policy that use it arrive (docs/ARCHITECTURE.md §3)."""
         events: list[dict] = []
         prev_mode = self.mode
         if x is not None:
@@ -135,7 +229,7 @@ class ControllerCore:
             gap = self.dropouts.observed(x, abstraction)
             if gap:
                 events.append({"event": "dropout_recovered", "steps": gap})
-            out = self._observed_step(t_ns, x, abstraction, policy, excitation_u, events)
+            out = self._observed_step(t_ns, x, abstraction, policy, excitation_u, events, tile_model)
         elif self.dropouts.missing(self.last_u):
             out = self._dropout_step(abstraction, policy, excitation_u, events)
         else:
@@ -150,7 +244,7 @@ class ControllerCore:
         out.events = events
         return out
 
-    def _observed_step(self, t_ns, x, abstraction, policy, excitation_u, events) -> ControlOutput:
+    def _observed_step(self, t_ns, x, abstraction, policy, excitation_u, events, tile_model=None) -> ControlOutput:
         if self.blind_since_ns is not None:
             events.append({"event": "sight_regained", "blind_for_s": (t_ns - self.blind_since_ns) * 1e-9})
             self.blind_since_ns = None
@@ -169,13 +263,17 @@ class ControllerCore:
         self.last_x, self.last_tile = x, tile
         info = abstraction.tiles.get(tile) if (abstraction is not None and tile is not None) else None
         model = info.model if info is not None else None
+        if model is None and tile_model is not None and excitation_u is None and info is not None and not info.blind:
+            model = tile_model   # real time: identified, not yet in this abstraction (step's docstring)
         if model is not None:
             self.last_model = model
         blind = bool(info.blind) if info is not None else False
         goal = self._goal(policy)
         goal_tile = abstraction.locate(goal) if abstraction is not None else None
         if float(np.linalg.norm(x - goal)) <= self.tolerance:
-            return ControlOutput(self._hold(model or self.last_model, x), Mode.DONE, tile, blind)
+            own = model is not None and info is not None and not info.blind and tile == goal_tile
+            return ControlOutput(self._hold(model or self.last_model, x, *((goal, info.box) if own else ())),
+                                 Mode.DONE, tile, blind)
         if info is not None and info.blind:
             # Seen inside a blind tile (its box reaches beyond the blind region): feedback with the
             # nominal model's reach law for the policy's blind action.
@@ -191,7 +289,7 @@ class ControllerCore:
         if info is None:
             return ControlOutput(self._hold(self.last_model, x), Mode.HOLD, tile, blind)
         if tile == goal_tile:
-            return ControlOutput(self._final_approach(model, x, goal), Mode.FINAL_APPROACH, tile, blind)
+            return ControlOutput(self._final_approach(model, x, goal, info.box), Mode.FINAL_APPROACH, tile, blind)
         u = self._reach_input(info, policy, x)
         if u is not None:
             return ControlOutput(u, Mode.REACH, tile, blind)
@@ -226,7 +324,8 @@ class ControllerCore:
             if reach is not None:
                 u = reach
         elif mode is Mode.FINAL_APPROACH and model is not None:
-            u = self._final_approach(model, x, self._goal(policy))
+            info = abstraction.tiles.get(tile) if abstraction is not None else None
+            u = self._final_approach(model, x, self._goal(policy), info.box if info is not None else None)
         elif mode in (Mode.DONE, Mode.HOLD):
             u = self._hold(model or self.last_model, x)
         return ControlOutput(np.asarray(u, dtype=float), mode, tile, False)
@@ -249,10 +348,11 @@ class ControllerCore:
             if k < len(self.schedule.inputs):
                 tile = self._nominal_tile(abstraction, k)
                 return ControlOutput(np.asarray(self.schedule.inputs[k]), Mode.BLIND_OPEN_LOOP, tile, True)
-            # Schedule over and still blind: restart from its end state (dead reckoning, RECOVER).
+            # Schedule over and still blind: restart from its end state (dead reckoning, RECOVER), in the
+            # blind tile that holds it (or the nearest blind tile when it is predicted in sight).
             end_state = np.asarray(self.schedule.nominal_states[-1])
             if abstraction is not None and policy is not None and self._start_schedule(
-                    t_ns, end_state, abstraction, policy) and len(self.schedule.inputs) > 0:
+                    t_ns, end_state, abstraction, policy, recover=True) and len(self.schedule.inputs) > 0:
                 return ControlOutput(np.asarray(self.schedule.inputs[0]), Mode.RECOVER,
                                      self._nominal_tile(abstraction, 0), True)
             self.schedule = None

@@ -48,7 +48,8 @@ import numpy as np
 from blind_planner.abstraction.builder import AbstractionBuilder
 from blind_planner.abstraction.document import Abstraction
 from blind_planner.cores.dead_reckoning import DropoutTracker
-from blind_planner.models.identification import OnlineIdentifier
+from blind_planner.models.affine import AffineModel, lipschitz_radii
+from blind_planner.models.identification import IdentificationError, OnlineIdentifier
 from blind_planner.scenario.config import Scenario
 from blind_planner.scenario.goals import GoalSchedule, ScheduledGoal
 
@@ -59,6 +60,15 @@ STATUS_EVENTS = ("tile_identified", "abstraction", "goal_applied")
 #: the cycle only adds spread for the condition number, and a smaller one keeps the robot nearer the
 #: tile centre against the drift.
 CYCLIC_EXCITATION_FRACTION = 0.5
+#: ``identification.bootstrap`` values that hand the first (prior-less) fit on as a prior instead of
+#: giving it to the start tile (docs/ARCHITECTURE.md §4.3).
+BOOTSTRAP_HANDING_OVER = ("handover", "return")
+#: ``return``: the way back to the start tile counts as stalled when, over a half-second window, the robot
+#: gets closer to the tile at less than a quarter of the centring law's 1 m/s
+#: (``models.identification.DEFAULT_MAX_CENTERING_SPEED``): the authority toward it is thin and going back
+#: would cost seconds per metre; the bootstrap then hands over where the robot is.
+RETURN_WINDOW_S = 0.5
+RETURN_MIN_SPEED = 0.25
 
 
 @dataclass
@@ -69,9 +79,27 @@ class IdentificationOutput:
     events: list[dict] = field(default_factory=list)
 
 
+def abstraction_event(abstraction: Abstraction, stats) -> dict:
+    """The ``abstraction`` event of a finished build (version, wall time, blind facets solved)."""
+    return {"event": "abstraction", "version": abstraction.version, "build_s": stats.wall_time_s,
+            "blind_solved": stats.blind_solved}
+
+
 class IdentificationCore:
-    def __init__(self, scenario: Scenario):
+    """Per-step identification (see the module docstring).
+
+    ``deferred_build`` (real time, docs/ARCHITECTURE.md §3 "Real time"): :meth:`step` never builds;
+    when the abstraction must be rebuilt it sets :attr:`build_requested`; the node takes the request
+    with :meth:`take_build_request`, builds snapshots of :attr:`builder` on worker threads and hands
+    the results back with :meth:`install`. Without it (lockstep, in-process) the build happens inside :meth:`step`.
+    """
+
+    def __init__(self, scenario: Scenario, deferred_build: bool = False):
         self.s = scenario
+        self.deferred_build = deferred_build
+        #: deferred: a rebuild is due and not yet taken by take_build_request
+        self.build_requested = False
+        self._first_build_requested = False
         self.builder = AbstractionBuilder(scenario)
         self.dt = scenario.dt
         self.tile: int | None = None
@@ -87,6 +115,21 @@ class IdentificationCore:
         self.noise_model = str(ip["noise_model"])
         self.max_velocity_error = float(ip["max_velocity_error"])
         self.max_noisy_steps = int(ip["max_noisy_steps"])
+        #: identification.bootstrap: "handover" (the first, prior-less fit, once ready, becomes the prior of the
+        #: tile the robot is in), "return" (the same after driving back where the drift cost ground toward the
+        #: goal) or "start_tile" (it runs on across tiles and its model goes to the start tile); §4.3
+        self.bootstrap = str(ip["bootstrap"])
+        #: the handed-over control model: the prior of every identification until a tile is identified,
+        #: and its error bound (noisy poses only)
+        self.bootstrap_model: AffineModel | None = None
+        self.bootstrap_error: IdentificationError | None = None
+        #: ``return``: (closest distance to the start tile so far, m; sim time it was reached, s)
+        self._return_best: tuple[float, float] | None = None
+        #: ``return``: the bootstrap identifier whose fit is ready while the robot is on its way back (no
+        #: excitation then: the fit needs none, and excitation mirrored off saturated inputs slows the way)
+        self._returning: OnlineIdentifier | None = None
+        #: (tile, records) the bootstrap hands to the next identifier of that tile (its samples there)
+        self._handover_records: tuple[int, list] | None = None
         #: noisy poses seen by an earlier identifier: later ones start with the position fit (§4.3)
         self.noise_detected = False
         self.noise_std: float | None = None     # the last position fit's noise estimate (m)
@@ -98,6 +141,16 @@ class IdentificationCore:
         self.pending_goal: np.ndarray | None = None   # due while there was no pose: applied at the next one
         #: identifiers (with a prior) of tiles left before their fit was ready, resumed on re-entry
         self.paused: dict[int, OnlineIdentifier] = {}
+
+    def take_build_request(self) -> bool:
+        """Deferred build: True (once) when a rebuild was requested since the last call."""
+        requested, self.build_requested = self.build_requested, False
+        return requested
+
+    def install(self, abstraction: Abstraction) -> None:
+        """Deferred build: a finished build becomes the current abstraction (if it is newer)."""
+        if self.abstraction is None or abstraction.version > self.abstraction.version:
+            self.abstraction = abstraction
 
     def request_goal(self, goal, stamp_ns: int = 0) -> tuple[str | None, ScheduledGoal | None]:
         """Queue a goal from ``goal_pose`` (same rule as the planner, :mod:`blind_planner.scenario.goals`)."""
@@ -116,16 +169,109 @@ class IdentificationCore:
             self.tile = None   # split: the tile containing x is entered anew below
 
     def _start_identifier(self, tile: int) -> None:
+        """A new identifier for ``tile``; prior: the nearest identified tile's model, else the handed-over
+        bootstrap model (both re-centred), else none (the bootstrap itself)."""
         box = self.builder.partition.box(tile)
-        self.identifier = OnlineIdentifier(box, self.s.input_box, self.dt, prior=self.builder.prior_for(tile),
+        prior = self.builder.prior_for(tile)
+        radii = self.builder.prior_radii_for(tile)
+        if prior is None and self.bootstrap_model is not None:
+            prior = self.bootstrap_model.recentered(box.center)
+            radii = self._bootstrap_radii(box.center)
+        self.identifier = OnlineIdentifier(box, self.s.input_box, self.dt, prior=prior,
                                            excitation_amplitude=CYCLIC_EXCITATION_FRACTION * self.excitation_amplitude,
                                            min_samples=self.min_samples, max_condition=self.max_condition,
                                            noise_model=self.noise_model, noisy=self.noise_detected,
                                            noise_std_hint=self.noise_std,
-                                           prior_radii=self.builder.prior_radii_for(tile),
+                                           prior_radii=radii,
                                            max_velocity_error=self.max_velocity_error,
                                            max_noisy_steps=self.max_noisy_steps)
         self.identifier_tile = tile
+        self._return_best, self._returning = None, None
+        handed, self._handover_records = self._handover_records, None
+        if handed is not None and handed[0] == tile:
+            for t, x, u in handed[1]:     # the bootstrap's last samples, all in this tile
+                self.identifier.add(t, x, u)
+
+    def _bootstrap_radii(self, center: np.ndarray) -> tuple[float, float] | None:
+        """``(eps_B, eps_c)`` of the bootstrap prior at a tile centred at ``center``, as
+        :meth:`AbstractionBuilder.prior_radii_for` for an identified tile: the Lipschitz radii from the
+        bootstrap's centre plus its own error bound; None for a noise-free bootstrap (no bound)."""
+        if self.bootstrap_error is None:
+            return None
+        _, eps_B, eps_c = lipschitz_radii(self.builder.L_df, self.builder.L_g, self.bootstrap_model.x_ref, center)
+        e_B, e_c = self.bootstrap_error.radii()
+        return float(eps_B + e_B), float(eps_c + e_c)
+
+    def _bootstrap_left_tile(self) -> bool:
+        """``handover``/``return``: the prior-less identifier has poses outside its tile, so its fit is not
+        the tile's."""
+        ident = self.identifier
+        return (self.bootstrap in BOOTSTRAP_HANDING_OVER and ident is not None and ident.prior is None
+                and not ident.stayed_in_tile())
+
+    def _bootstrap_done(self, tile: int, x: np.ndarray, t: float) -> bool:
+        """The prior-less identifier's fit passes the readiness rules while the robot is, or was, outside
+        its tile: the fit goes on as the prior of the tile the robot is in (``handover``), or, with
+        ``return``, once no ground is lost (:meth:`_ground_lost`: back in the start tile or no farther
+        from the goal than at the start) or the way back stalls (:meth:`_return_stalled`); until then the
+        bootstrap identifier keeps driving to its tile's centre and refitting on every sample
+        (docs/ARCHITECTURE.md §4.3)."""
+        ident = self.identifier
+        if self.bootstrap not in BOOTSTRAP_HANDING_OVER or ident is None or ident.prior is not None:
+            return False
+        if self.identifier_tile == tile and ident.stayed_in_tile():
+            return False          # still a sample set of its own tile: identify that tile as usual
+        if not ident.ready():
+            return False
+        if self.bootstrap == "handover" or tile == self.identifier_tile or not self._ground_lost(x):
+            return True
+        stalled = self._return_stalled(x, t)
+        self._returning = None if stalled else ident
+        return stalled
+
+    def _ground_lost(self, x: np.ndarray) -> bool:
+        """The robot is farther from the goal than the bootstrap's first pose: the drift carried it away from
+        where the route goes (``return`` drives back only then; a drift toward the goal is ground gained)."""
+        poses = self.identifier.poses()
+        start = poses[0] if poses.shape[0] else x
+        goal = np.asarray(self.builder.target, dtype=float)
+        return float(np.linalg.norm(x - goal)) > float(np.linalg.norm(start - goal))
+
+    def _return_stalled(self, x: np.ndarray, t: float) -> bool:
+        """``return``: over the last :data:`RETURN_WINDOW_S` the robot got closer to the start tile by less
+        than :data:`RETURN_MIN_SPEED` times that (the authority toward it is too thin to be worth the wait)."""
+        box = self.identifier.tile
+        d = float(np.linalg.norm(x - np.clip(x, box.lo, box.hi)))
+        if self._return_best is None:
+            self._return_best = (d, t)
+            return False
+        d0, t0 = self._return_best
+        if t - t0 < RETURN_WINDOW_S - 1e-9:
+            return False
+        if d0 - d < RETURN_MIN_SPEED * (t - t0):
+            return True
+        self._return_best = (d, t)
+        return False
+
+    def _hand_over(self, tile: int, x: np.ndarray, events: list) -> None:
+        """End the bootstrap: its fit becomes :attr:`bootstrap_model` (the prior the new tile's identifier
+        starts with below) and its trailing records inside ``tile`` that identifier's first samples;
+        event ``identification_bootstrap`` with how far the robot moved and whether it returned to the
+        start tile."""
+        ident = self.identifier
+        res = ident.result()
+        self.bootstrap_model, self.bootstrap_error = res.model, res.error
+        if res.error is not None:
+            self.noise_std = res.error.noise_std    # weighs the next (noisy) fit's prior, as after a tile
+        self._handover_records = (tile, ident.records_inside(self.builder.partition.box(tile)))
+        first = ident.poses()[0] if ident.poses().shape[0] else np.asarray(x, dtype=float)
+        moved = max(ident.moved_m(), float(np.linalg.norm(np.asarray(x, dtype=float) - first)))
+        events.append({"event": "identification_bootstrap", "from_tile": self.identifier_tile, "tile": tile,
+                       "steps": ident.n_steps, "moved_m": moved, "stayed_in_tile": False,
+                       "returned": tile == self.identifier_tile})
+        self.identifier = None
+        self._return_best = None
+        self._returning = None
 
     def _bound_allows_an_exit(self) -> bool:
         """False while a noisy fit's bound excludes every exit its model alone would certify and the
@@ -157,7 +303,7 @@ class IdentificationCore:
     def step(self, t_ns: int, x: np.ndarray | None, u_prev: np.ndarray | None) -> IdentificationOutput:
         t = t_ns * 1e-9
         events: list[dict] = []
-        rebuild = self.abstraction is None
+        rebuild = self.abstraction is None and not self._first_build_requested
         due = self.goals.due(t_ns)
         if due is not None:
             self.pending_goal = due.goal
@@ -168,7 +314,7 @@ class IdentificationCore:
             self.driving.add(self.last[0], self.last[1], u_prev)
         if self.identifier is not None and self.last is not None and u_prev is not None:
             self.identifier.add(self.last[0], self.last[1], u_prev)
-            ready = self.identifier.ready() and self._bound_allows_an_exit()
+            ready = self.identifier.ready() and self._bound_allows_an_exit() and not self._bootstrap_left_tile()
             if self.identifier.noisy and not self.noise_detected:
                 self.noise_detected = True
                 events.append({"event": "noise_detected", "tile": self.identifier_tile,
@@ -178,7 +324,8 @@ class IdentificationCore:
                 self.builder.add_identified(self.identifier_tile, res.model, res.error)
                 event = {"event": "tile_identified", "tile": self.identifier_tile,
                          "samples": res.n_samples, "residual_rms": res.residual_rms,
-                         "condition": res.condition_number}
+                         "condition": res.condition_number, "moved_m": self.identifier.moved_m(),
+                         "stayed_in_tile": self.identifier.stayed_in_tile()}
                 if res.error is not None:
                     self.noise_std = res.error.noise_std
                     event.update(method=res.method, noise_std=res.error.noise_std, eps_B=res.error.eps_B,
@@ -209,6 +356,8 @@ class IdentificationCore:
                     tile = self.builder.partition.locate(x)
                 events.append({"event": "tile_entry", "tile": tile})
                 self.tile = tile
+            if self._bootstrap_done(tile, x, t):
+                self._hand_over(tile, x, events)
             if (self.identifier is not None and self.identifier_tile != tile
                     and self.identifier.prior is not None):
                 # With a prior the drift is cancelled from the first step, so a new tile gets its own
@@ -229,17 +378,24 @@ class IdentificationCore:
         elif not dropout:
             self.tile = None
         abstraction = None
-        if rebuild:
+        if rebuild and self.deferred_build:
+            self.build_requested = True   # the node builds snapshots on its workers (take_build_request)
+            self._first_build_requested = True
+        elif rebuild:
             self.abstraction = self.builder.build(t_ns)
             abstraction = self.abstraction
-            events.append({"event": "abstraction", "version": abstraction.version,
-                           "build_s": self.builder.stats.wall_time_s, "blind_solved": self.builder.stats.blind_solved})
+            events.append(abstraction_event(abstraction, self.builder.stats))
         excitation = None
         if self.identifier is not None and x is not None:
-            excitation = self.identifier.next_input(x, t)
+            excitation = (self.identifier.base_input(x, t) if self.identifier is self._returning
+                          else self.identifier.next_input(x, t))
         self.last = (t, None if x is None else np.asarray(x, dtype=float))
         if self.identifier is not None and x is None and not dropout:
-            # Sight lost while identifying: drop this identifier (its samples stop here).
+            # Sight lost while identifying: drop this identifier (its samples stop here), keeping a
+            # bootstrap's fit (or at least its determined control model) as the next identification's prior.
+            ident = self.identifier
+            if self.bootstrap in BOOTSTRAP_HANDING_OVER and ident.prior is None and ident.control_ready():
+                self.bootstrap_model = ident.result().model if ident.ready() else ident.control_model()
             self.identifier = None
         if x is not None:
             self.dropouts.observed(x, self.abstraction)

@@ -101,6 +101,9 @@ class StepJoiner:
       (identification in lockstep: ``cmd_vel`` k-1); otherwise the newest one at or before
       t_{k-1} is used, whatever has arrived (real-time mode).
 
+    With ``wait_for_documents`` False (real time) a step does not wait for the document versions its
+    ticks name: it gets the named version when it is in, else the newest one held (or None).
+
     Usage::
 
         for step in joiner.ready():
@@ -120,7 +123,8 @@ class StepJoiner:
 
     def __init__(self, period_ns: int, ticks: Sequence[str], *, observed_from: str | None = None,
                  documents: Mapping[str, tuple[str, str]] | None = None, previous_input: bool = False,
-                 wait_for_previous: bool = True, repeat_size: int = 256, pose_in_tick: bool = False) -> None:
+                 wait_for_previous: bool = True, repeat_size: int = 256, pose_in_tick: bool = False,
+                 wait_for_documents: bool = True) -> None:
         if period_ns <= 0:
             raise ValueError(f"StepJoiner: period_ns must be positive, got {period_ns}")
         if not ticks:
@@ -137,6 +141,7 @@ class StepJoiner:
         self._docs: dict[str, dict[int, Any]] = {kind: {} for kind in self.doc_refs}
         self.previous_input = previous_input
         self.wait_for_previous = wait_for_previous
+        self.wait_for_documents = wait_for_documents
         self._previous = StampBuffer()
         self._repeats = RepeatCache(repeat_size)
         self.pose_in_tick = pose_in_tick
@@ -210,6 +215,14 @@ class StepJoiner:
         """The kept document ``kind`` of ``version``, or None."""
         return self._docs[kind].get(version)
 
+    def latest_document(self, kind: str) -> tuple[int, Any]:
+        """``(version, document)`` of the newest kept document ``kind``; ``(0, None)`` when none."""
+        store = self._docs[kind]
+        if not store:
+            return 0, None
+        version = max(store)
+        return version, store[version]
+
     # -- steps ----------------------------------------------------------------------------------
     def pending(self) -> ReadyStep | None:
         """Step ``next_stamp`` if all its inputs are in, else None (does not move on)."""
@@ -231,6 +244,9 @@ class StepJoiner:
                 if previous is None:
                     previous = self._previous.latest_at_or_before(prev)
         versions = {kind: int(ticks[stream][field]) for kind, (stream, field) in self.doc_refs.items()}
+        if not self.wait_for_documents:   # real time: the named version if it is in, else the newest
+            versions = {kind: v if v in self._docs[kind] else self.latest_document(kind)[0]
+                        for kind, v in versions.items()}
         if any(v and v not in self._docs[kind] for kind, v in versions.items()):
             return None
         documents = {kind: self._docs[kind].get(v) for kind, v in versions.items()}

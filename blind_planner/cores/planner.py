@@ -3,7 +3,10 @@
 On each new abstraction, tile entry with a pose, or new goal it builds the transition system over
 the tiles (:mod:`blind_planner.planning.transition_system`), solves the SSP (:mod:`blind_planner.planning.ssp`) and
 returns a new :class:`~blind_planner.abstraction.document.Policy`; otherwise it returns None (policy
-unchanged).
+unchanged). The policy carries its probability of reaching the goal tile rather than FAILURE, the
+blind actions whose boundary exits carry the rest, and its expected time under the time cost; a
+policy below ``risk.min_success_probability`` is refused as ``no_policy`` naming those actions
+(docs/ARCHITECTURE.md §4.8).
 """
 
 from __future__ import annotations
@@ -57,6 +60,8 @@ class PlannerCore:
         self.lam = float(scenario["risk.lambda"]) if lam is None else float(lam)
         self.cost_model = scenario["risk.cost_model"]
         self.failure_cost = float(scenario["risk.failure_cost"])
+        #: a policy less likely than this to reach the goal (not FAILURE) is refused (docs/ARCHITECTURE.md §4.8)
+        self.min_success = float(scenario["risk.min_success_probability"])
         self.goal = scenario.target
         self._goal_changed = False
         self.goals = GoalSchedule.for_scenario(scenario)
@@ -116,6 +121,19 @@ class PlannerCore:
             reason = f"no proper policy from tile {self.tile} to the goal tile {goal_tile}"
             events.append({"event": "no_policy", "tile": self.tile, "reason": reason})
             return PlanOutput(None, events, True, reason)
+        success = float(system.success_probability(sol)[start_state])
+        risky = [{"tile": int(system.choice_tile[c]), "facet": int(system.choice_facet[c]),
+                  "successor": int(system.mdp.actions[c][2]), "p_failure": p_fail, "share": share}
+                 for c, p_fail, share in system.failure_shares(sol, self.tile)]
+        if success < self.min_success:
+            worst = "; ".join(f"tile {r['tile']} facet {r['facet']} -> {r['successor']}: "
+                              f"p_failure {r['p_failure']:.3f}, share {r['share']:.3f}" for r in risky[:5])
+            reason = (f"the SSP policy from tile {self.tile} reaches the goal tile {goal_tile} with probability "
+                      f"{success:.4f} < risk.min_success_probability = {self.min_success:g}; "
+                      f"the risk is carried by the blind actions {worst or '(none)'}")
+            events.append({"event": "no_policy", "tile": self.tile, "reason": reason,
+                           "success_probability": success, "risky_actions": risky})
+            return PlanOutput(None, events, True, reason)
         actions: dict[int, tuple[int, int]] = {}
         values: dict[int, float] = {}
         for tid, s in system.state_of.items():
@@ -133,11 +151,13 @@ class PlannerCore:
                 break
             route.append(nxt)
         self.version += 1
+        expected_time = float(system.expected_time(sol)[start_state])
         self.policy = Policy(self.version, abstraction.version, t_ns, self.tile, actions, values, route, self.lam,
-                             [float(v) for v in self.goal])
+                             [float(v) for v in self.goal], success, expected_time, risky)
         events.append({"event": "replanned", "version": self.version, "tile": self.tile,
                        "value": values[self.tile], "route": route, "iterations": int(sol.iterations),
-                       "solve_time_s": float(sol.solve_time_s)})
+                       "solve_time_s": float(sol.solve_time_s), "success_probability": success,
+                       "expected_time_s": expected_time})
         return PlanOutput(self.policy, events)
 
     @staticmethod

@@ -6,13 +6,16 @@ node and the in-process loop (:mod:`blind_planner.run.in_process`) both drive a
 :class:`SimStepper`, so the two paths step by the same rules:
 
 * **start-up**: before step 0, wait for a ``ground_truth/pose`` subscriber (``min_pose_subscribers``)
-  and, in lockstep, a ``cmd_vel`` publisher, then ``startup_settle_s`` more wall seconds;
+  and a ``cmd_vel`` publisher, then ``startup_settle_s`` more wall seconds;
 * **lockstep**: after publishing step k, wait for the command stamped exactly t_k (older stamps are
   dropped, newer ones are errors), apply it and publish step k+1; with no command for
   ``resend_period_s`` wall seconds, publish step k again;
-* **real time** (``real_time_factor > 0``): step every ``dt / real_time_factor`` wall seconds, never
-  wait; apply the newest command at most ``command_timeout_s`` sim seconds older than t_k, else the
-  zero command;
+* **real time** (``real_time_factor > 0``): step 0 is armed as in lockstep (published, resent every
+  ``resend_period_s``, until the command stamped 0 arrives: the control chain is up, so the robot
+  does not drift away while the nodes finish starting); from then on step every
+  ``dt / real_time_factor`` wall seconds, never wait; apply the newest command at most
+  ``command_timeout_s`` sim seconds older than t_k, else the zero command; a step whose applied
+  command is not the one stamped t_k is a *deadline miss*;
 * **finishing**: stop at step ``final_step`` (its command is echoed but not integrated).
 
 Events go in (:meth:`SimStepper.check_startup`, :meth:`SimStepper.on_command`,
@@ -133,10 +136,15 @@ class SimStepper:
         self.started = False
         self.finished = False
         self.stale_count = 0       #: real time: steps that applied the zero command
+        #: real time: steps whose applied command was not the one stamped t_k (late or missing): the
+        #: controller missed the period's deadline (docs/ARCHITECTURE.md §3 "Real time")
+        self.deadline_misses = 0
         self.resend_count = 0      #: lockstep: repeats of a step
         self.older_count = 0       #: commands dropped as older (or, in real time, not newer)
         self.newer_count = 0       #: commands stamped after the current step
         self.latest_cmd: tuple[int, np.ndarray] | None = None   #: real time: (stamp_ns, command)
+        #: real time: step 0's command has come (before, step 0 is resent and nothing is integrated)
+        self.armed = False
         self._last_publish = 0.0
         self._next_tick = math.inf
         self._startup_t0 = clock()
@@ -159,7 +167,8 @@ class SimStepper:
         """Peer counts (polled by the caller): ``[Started, PublishStep(0)]`` once ready and settled."""
         if self.started:
             return []
-        ready = pose_subscribers >= self.min_pose_subscribers and (cmd_publishers >= 1 or not self.lockstep)
+        # real time too: step 0 is armed by a command, so a controller must be there to answer it
+        ready = pose_subscribers >= self.min_pose_subscribers and cmd_publishers >= 1
         now = self.clock()
         if ready and self._ready_since is None:
             self._ready_since = now
@@ -179,9 +188,7 @@ class SimStepper:
         if self.started:
             return []
         self.started = True
-        if not self.lockstep:
-            self._next_tick = self.clock() + self.wall_period_s
-        return [self._publish(resend=False)]
+        return [self._publish(resend=False)]   # real time too: step 0 waits for its command (armed)
 
     def on_command(self, stamp_ns: int, command: np.ndarray | Callable[[], np.ndarray]) -> list[SimAction]:
         """A command stamped ``stamp_ns`` arrived.
@@ -197,10 +204,15 @@ class SimStepper:
         if stamp_ns > t:
             self.newer_count += 1
             return [IgnoreCommand(stamp_ns, IGNORED_NEWER, t)]
-        if self.lockstep:
+        if self.lockstep or not self.armed:
             if stamp_ns < t or self.finished:
                 self.older_count += 1
                 return [IgnoreCommand(stamp_ns, IGNORED_OLDER, t)]
+            if not self.lockstep:   # real time: step 0 answered, the wall-clock grid starts now
+                self.armed = True
+                self._next_tick = self.clock() + self.wall_period_s
+                self.latest_cmd = (stamp_ns, _value(command))
+                return self._apply(self.latest_cmd[1], stale=False)
             return self._apply(_value(command), stale=False)
         if self.latest_cmd is not None and stamp_ns <= self.latest_cmd[0]:
             self.older_count += 1
@@ -219,7 +231,7 @@ class SimStepper:
         if not self.started or self.finished:
             return []
         now = self.clock()
-        if self.lockstep:
+        if self.lockstep or not self.armed:
             if now - self._last_publish >= self.resend_period_s:
                 self.resend_count += 1
                 return [self._publish(resend=True)]
@@ -231,6 +243,8 @@ class SimStepper:
         if self._next_tick < now:   # more than a period late: skip the missed ticks
             self._next_tick += math.ceil((now - self._next_tick) / period) * period
         t = self.t_ns
+        if self.latest_cmd is None or self.latest_cmd[0] != t:
+            self.deadline_misses += 1
         if self.latest_cmd is not None and t - self.latest_cmd[0] <= self.timeout_ns:
             return self._apply(self.latest_cmd[1], stale=False)
         self.stale_count += 1

@@ -32,7 +32,10 @@ def affine_arrays(owner: str, A, B, c, x_ref, batched: bool = False) -> tuple[np
     and ``x_ref`` flattened first. A batch (:class:`~blind_planner.reach.facet.ModelBatch`): the same
     with a leading axis T on all four. Raises ShapeError naming ``owner.<field>`` and both shapes.
     """
-    A, B, c, x_ref = (np.asarray(v, dtype=float) for v in (A, B, c, x_ref))
+    # C-contiguous copies where needed: numpy's small matrix products take different summation paths
+    # for strided views, so a model decoded from a message (contiguous) and the same model built in
+    # process (possibly a transposed view) would otherwise give results that differ in the last bit.
+    A, B, c, x_ref = (np.ascontiguousarray(v, dtype=float) for v in (A, B, c, x_ref))
     if not batched:
         c, x_ref = c.reshape(-1), x_ref.reshape(-1)
     elif c.ndim != 2:

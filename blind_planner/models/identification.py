@@ -64,6 +64,11 @@ DEFAULT_EXCITATION_AMPLITUDE = 0.5
 #: the tile centre within a few steps (0.33 s time constant) and leaves input authority for the probes.
 DEFAULT_CENTERING_GAIN = 3.0
 DEFAULT_MAX_CENTERING_SPEED = 1.0
+#: Largest move per step of an excitation offset (probe or cycle), as a fraction of the tile's smallest
+#: half side (:meth:`OnlineIdentifier.excitation_scale`): the offsets alternate in sign and the centring
+#: pulls back, so a fifth of the half side per step keeps most of it in reserve for the drift-cancelling
+#: error. Binds only in small tiles or at slow control rates (1 m tiles at 20 Hz: 1 m/s moves 5 cm).
+EXCITATION_STEP_FRACTION = 0.2
 #: Weak ridge (per sample mean) of the control model's B and c toward the prior (or zero): fixes the
 #: input directions not yet probed without overriding the data.
 DEFAULT_CONTROL_PRIOR_WEIGHT = 1e-3
@@ -689,6 +694,8 @@ class OnlineIdentifier:
     ``dt = 0.05`` s) the last-probed axis drifts for about three steps, ~0.7 m, so from the centre
     of a 1 m tile the robot is outside the tile when the fit is ready, and from a boundary tile it
     can leave the workspace. With a neighbour's model as prior the drift is cancelled from step 0.
+    The identification core therefore hands such a fit on as the prior of the tile the robot is in
+    (:meth:`poses`, :meth:`stayed_in_tile`, :meth:`records_inside`; docs/ARCHITECTURE.md §4.3).
     """
 
     def __init__(
@@ -786,6 +793,48 @@ class OnlineIdentifier:
     def n_steps(self) -> int:
         """Number of control steps fed so far."""
         return len(self._t)
+
+    def records_inside(self, box: Box) -> list[tuple[float, np.ndarray, np.ndarray]]:
+        """The longest trailing run of ``(t, x, u)`` records fed so far whose poses are all measured and in
+        ``box``: samples another identifier of that tile can start from (docs/ARCHITECTURE.md §4.3)."""
+        out: list[tuple[float, np.ndarray, np.ndarray]] = []
+        for t, x, u in zip(reversed(self._t), reversed(self._x), reversed(self._u)):
+            if not (np.all(np.isfinite(x)) and box.contains(x)):
+                break
+            out.append((t, x.copy(), u.copy()))
+        return out[::-1]
+
+    def poses(self) -> np.ndarray:
+        """``(K, n)`` the measured poses fed so far (missing ones left out)."""
+        X = np.array(self._x, dtype=float).reshape(-1, self.n)
+        return X[np.all(np.isfinite(X), axis=1)]
+
+    def moved_m(self) -> float:
+        """How far the robot got from the first pose while this identifier ran (largest distance, m)."""
+        X = self.poses()
+        return float(np.max(np.linalg.norm(X - X[0], axis=1))) if X.shape[0] else 0.0
+
+    def stayed_in_tile(self) -> bool:
+        """Every pose fed so far lies in the tile (closed box): the fit describes the tile's own samples."""
+        X = self.poses()
+        return bool(np.all((X >= self.tile.lo) & (X <= self.tile.hi)))
+
+    def control_ready(self, pending: tuple[float, np.ndarray] | None = None) -> bool:
+        """The control model's ``(B, c)`` is determined by the data: at least ``m + 1`` samples (``pending``
+        completes the last) with affinely independent inputs, i.e. the drift can be cancelled in every
+        direction (the bootstrap of a prior-less identification is over, docs/ARCHITECTURE.md §4.3)."""
+        _, U, _ = self.samples(pending)
+        if U.shape[0] < self.m + 1:
+            return False
+        return int(np.linalg.matrix_rank(np.hstack([U, np.ones((U.shape[0], 1))]))) == self.m + 1
+
+    def control_model(self, x=None, t: float | None = None) -> AffineModel | None:
+        """The model the inputs are computed with (the refit of every step; ``x`` measured at ``t`` completes
+        the last sample): a prior for the next identification once :meth:`control_ready`."""
+        pending = None
+        if x is not None and self._t:
+            pending = (self._t[-1] + self.dt if t is None else float(t), np.asarray(x, dtype=float).reshape(-1))
+        return self._control_model(pending)
 
     def samples(self, pending: tuple[float, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Current ``(X, U, Xdot)`` (see :func:`finite_difference_samples`).
@@ -891,8 +940,12 @@ class OnlineIdentifier:
 
     def base_input(self, x, t: float | None = None) -> np.ndarray:
         """Drift-cancelling (centring) input ``(m,)`` at pose ``x`` (measured at ``t``) under the control model."""
+        return self._base_and_model(x, t)[0]
+
+    def _base_and_model(self, x, t: float | None = None) -> tuple[np.ndarray, AffineModel | None]:
+        """:meth:`base_input` and the control model it was computed with (None: none yet)."""
         if x is None:
-            return self._base.copy()
+            return self._base.copy(), None
         x = np.asarray(x, dtype=float).reshape(-1)
         if x.shape != (self.n,):
             raise ShapeError(f"OnlineIdentifier: x must have shape ({self.n},), got {x.shape}")
@@ -901,18 +954,32 @@ class OnlineIdentifier:
             pending = (self._t[-1] + self.dt if t is None else float(t), x)
         model = self._control_model(pending)
         if model is None:
-            return self._base.copy()
-        return drift_cancelling_input(model, x, self.input_box, self.centering_velocity(x), anchor=self._base)
+            return self._base.copy(), None
+        return drift_cancelling_input(model, x, self.input_box, self.centering_velocity(x), anchor=self._base), model
+
+    def excitation_scale(self, model: AffineModel | None, delta: np.ndarray) -> float:
+        """Factor (<= 1) on an excitation offset ``delta`` so that under ``model`` it moves the robot by at most
+        :data:`EXCITATION_STEP_FRACTION` of the tile's smallest half side per step (``dt ||B delta||_inf``):
+        the samples stay in the tile whatever its size and the control period. 1 without a model; a
+        prior-less model knows nothing of a column not yet probed (ridged to zero), so the bootstrap's
+        probes, which are what learns those columns, are not scaled."""
+        if model is None:
+            return 1.0
+        step = self.dt * float(np.max(np.abs(model.B @ delta)))
+        cap = EXCITATION_STEP_FRACTION * 0.5 * float(np.min(self.tile.size))
+        return 1.0 if step <= cap else cap / step
 
     def next_input(self, x, t: float | None = None) -> np.ndarray:
         """Input ``(m,)`` for the coming step, given the pose ``x`` just measured at ``t`` (or None).
 
         Call before :meth:`add` for the same step; ``t`` defaults to one period after the last
-        :meth:`add`. The pose completes the previous step's sample for the control model.
+        :meth:`add`. The pose completes the previous step's sample for the control model. The probes and
+        the cyclic excitation are scaled down where they would move the robot by more than a small part
+        of the tile per step (:meth:`excitation_scale`).
         """
         if self.noisy and x is not None and (self.prior is not None or len(self._t) > self.m):
             return self._excursion_input(x, t)
-        self._base = self.base_input(x, t)
+        self._base, model = self._base_and_model(x, t)
         k = len(self._t)
         if k == 0:
             delta = np.zeros(self.m)
@@ -921,7 +988,7 @@ class OnlineIdentifier:
             delta[k - 1] = self.probe_amplitude
         else:
             delta = excitation_offsets(self.m, k - self.m, self.excitation_amplitude)[-1]
-        return _reflect_into(self._base, delta, self.input_box)
+        return _reflect_into(self._base, self.excitation_scale(model, delta) * delta, self.input_box)
 
     def excursion_target(self, k: int | None = None) -> np.ndarray:
         """Centring target of the noise-aware excitation at step ``k`` (default: the coming step)."""

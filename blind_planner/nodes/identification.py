@@ -6,18 +6,30 @@ command whose effect pose k shows). It then publishes the abstraction on
 ``blind_planner/abstraction`` (latched, versioned JSON, only when it changed) and its own tick
 ``blind_planner/identification_tick`` ``{stamp_ns, observed, abstraction_version, excitation_u,
 tile}`` that the planner and controller wait for.
+
+Real time (``sim.real_time_factor`` > 0, docs/ARCHITECTURE.md §3 "Real time"): the per-step part
+(samples, identification, refinement, the excitation request) runs in the callbacks, so the tick
+goes out within milliseconds; abstraction builds run on snapshots of the builder, driven by two
+worker threads (:class:`~blind_planner.nodes.worker.LatestJobWorker`: the newest request wins): a
+quick build on the thread, a full build in a niced child process
+(:class:`~blind_planner.nodes.build_process.BuildProcess`); the ticks name the newest published
+abstraction.
 """
 
 from __future__ import annotations
+
+import threading
 
 from geometry_msgs.msg import PoseStamped, TwistStamped
 from rclpy.node import Node
 from std_msgs.msg import String
 
-from blind_planner.cores.identification import STATUS_EVENTS, IdentificationCore
+from blind_planner.cores.identification import STATUS_EVENTS, IdentificationCore, abstraction_event
 from blind_planner.cores.lockstep import StepJoiner
+from blind_planner.nodes.build_process import BuildProcess
 from blind_planner.nodes.common import DOCUMENT_QOS, STEP_QOS, run_node, subscribe_goal
 from blind_planner.nodes.lockstep import StepNode
+from blind_planner.nodes.worker import LatestJobWorker
 from blind_planner.topics import ABSTRACTION, CMD_VEL, GATE_TICK, GOAL_POSE, IDENTIFICATION_TICK, POSE
 from msg_adapters import encode_identification_tick, encode_json, pose_to_state, twist_to_input
 from msg_adapters.errors import MessageError
@@ -29,10 +41,17 @@ class Identification(StepNode, Node):
     def __init__(self) -> None:
         super().__init__(NODE_NAME)
         self.init_step_node()
-        self.declare_parameter("lockstep", bool(self.scenario["sim.lockstep"]) and
-                               float(self.scenario["sim.real_time_factor"]) == 0.0)
-        self.lockstep = bool(self.get_parameter("lockstep").value)
-        self.core = IdentificationCore(self.scenario)
+        self.core = IdentificationCore(self.scenario, deferred_build=not self.lockstep)
+        #: real time: builds run on a worker thread on snapshots of the builder; the lock covers the
+        #: core between the step callbacks and the worker taking its snapshot
+        self.core_lock = threading.Lock()
+        #: real time: a quick build (observed tiles; blind tiles copied from the newest full build) and a
+        #: full build, each on its own worker (docs/ARCHITECTURE.md §3 "Real time")
+        self.quick_worker = None if self.lockstep else LatestJobWorker("quick abstraction build", self._build_quick)
+        self.full_worker = None if self.lockstep else LatestJobWorker("full abstraction build", self._build_full)
+        self.last_full = None
+        #: real time: full builds run in a niced child process (the quick ones on the thread)
+        self.build_process = None if self.lockstep else BuildProcess(self.scenario.data)
         # step k: gate tick k, pose k if observed, and cmd_vel k-1 (waited for in lockstep only)
         self.joiner = StepJoiner(self.dt_ns, ("gate",), previous_input=True, wait_for_previous=self.lockstep,
                                  pose_in_tick=True)
@@ -56,7 +75,8 @@ class Identification(StepNode, Node):
         except MessageError as exc:
             self.get_logger().info(f"ignored goal: {exc}")
             return
-        reason, scheduled = self.core.request_goal(goal, stamp)
+        with self.core_lock:
+            reason, scheduled = self.core.request_goal(goal, stamp)
         if reason is not None:
             self.get_logger().info(f"ignored goal {goal.tolist()}: {reason}")
         elif not scheduled.duplicate:
@@ -74,19 +94,70 @@ class Identification(StepNode, Node):
 
     # -- the step -------------------------------------------------------------------------------
     def _advance(self) -> None:
+        for worker in (self.quick_worker, self.full_worker):
+            if worker is not None:
+                worker.raise_failure()   # a build that crashed ends the node, as a callback would
         for step in self.joiner.ready():
             stamp, observed = step.stamp, step.observed
-            out = self.core.step(stamp, step.pose, step.previous)
+            pose = step.pose
+            if pose is not None and not self.scenario.workspace.contains(pose):
+                pose = None   # outside the workspace: the run ends at this step (simulator); nothing to learn
+            with self.core_lock:
+                out = self.core.step(stamp, pose, step.previous)
+                build = self.core.take_build_request()
+                # real time: the current tile's model goes with the tick, ahead of the abstraction
+                model = None if self.lockstep else self.core.builder.models.get(self.core.tile)
             if out.abstraction is not None:
                 self.abstraction_pub.publish(encode_json("blind_planner/abstraction", out.abstraction.to_dict()))
+            if build:
+                self.quick_worker.submit(stamp)
+                self.full_worker.submit(stamp)
             version = self.core.abstraction.version if self.core.abstraction is not None else 0
             tick = encode_identification_tick(NODE_NAME, stamp, observed, version, out.excitation_u, out.tile,
-                                              step.pose)
+                                              step.pose, None if model is None else model.to_dict())
             self.tick_pub.publish(tick)
             for e in out.events:
                 if e.get("event") in STATUS_EVENTS:
                     self.publish_status("ok", stamp_ns=stamp, **e)
             self.joiner.finish(step, [tick])
+
+    def _build_quick(self, stamp: int) -> None:
+        """Real time, quick worker: the observed tiles now, the blind ones from the newest full build."""
+        with self.core_lock:
+            snapshot = self.core.builder.snapshot()
+        self._publish_build(stamp, snapshot, snapshot.build(stamp, solve_blind=False, blind_from=self.last_full),
+                            "quick")
+
+    def _build_full(self, stamp: int) -> None:
+        """Real time, full worker: every tile solved. When quick builds overtook it meanwhile, the next
+        quick build carries its blind solutions instead (it is not published as an older version)."""
+        with self.core_lock:
+            snapshot = self.core.builder.snapshot()
+        abstraction, snapshot.stats = self.build_process.build(snapshot, stamp)
+        self.last_full = abstraction
+        current = self.core.abstraction
+        if current is None or abstraction.version > current.version:
+            self._publish_build(stamp, snapshot, abstraction, "full")
+        else:
+            self.quick_worker.submit(stamp)
+
+    def _publish_build(self, stamp: int, snapshot, abstraction, kind: str) -> None:
+        with self.core_lock:
+            current = self.core.abstraction
+            if current is not None and abstraction.version <= current.version:
+                return
+            self.abstraction_pub.publish(encode_json("blind_planner/abstraction", abstraction.to_dict()))
+            self.core.install(abstraction)
+        self.publish_status("ok", stamp_ns=stamp, build=kind, **snapshot.stats.details,
+                            **abstraction_event(abstraction, snapshot.stats))
+
+    def destroy_node(self) -> None:
+        if self.build_process is not None:
+            self.build_process.close()     # first: a full build in progress is abandoned
+        for worker in (self.quick_worker, self.full_worker):
+            if worker is not None:
+                worker.close()
+        super().destroy_node()
 
 
 def main(args=None) -> int:

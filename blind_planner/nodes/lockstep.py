@@ -40,6 +40,11 @@ class StepNode:
         self.scenario = load_scenario_parameter(self)
         self.dt_ns = self.scenario.period_ns
         self.n, self.m = self.scenario.n, self.scenario.m
+        # Lockstep (the default) or real time (docs/ARCHITECTURE.md §3), as the simulator decides it:
+        # real time exactly when sim.real_time_factor > 0.
+        self.real_time_factor = float(self.scenario["sim.real_time_factor"])
+        self.declare_parameter("lockstep", bool(self.scenario["sim.lockstep"]) and self.real_time_factor == 0.0)
+        self.lockstep = bool(self.get_parameter("lockstep").value)
         self.status_pub = self.create_publisher(String, STATUS, RECORD_QOS)
         #: Messages dropped as invalid, per topic (reported on status, summed into metrics.json).
         self.rejections: collections.Counter = collections.Counter()

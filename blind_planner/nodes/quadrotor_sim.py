@@ -215,9 +215,8 @@ class QuadrotorSim(Node):
                 self.get_logger().info(f"peers present ({a.pose_subscribers} pose subscriber(s), "
                                        f"{a.cmd_publishers} command publisher(s)); publishing step 0")
             elif isinstance(a, Waiting):
-                need = f"a {GROUND_TRUTH_POSE} subscriber (have {a.pose_subscribers})"
-                if self.lockstep_mode:
-                    need += f" and a {CMD_VEL} publisher (have {a.cmd_publishers})"
+                need = (f"a {GROUND_TRUTH_POSE} subscriber (have {a.pose_subscribers}) and a {CMD_VEL} "
+                        f"publisher (have {a.cmd_publishers})")
                 self.get_logger().info(f"waiting for {need}; {a.waited_s:.0f} s so far")
 
     def _apply(self, a: ApplyCommand) -> None:
@@ -299,7 +298,8 @@ class QuadrotorSim(Node):
                 "mode": "lockstep" if self.lockstep_mode else "real_time", "step": st.k,
                 "stamp_ns": st.t_ns, "sim_time_s": st.k * self.dt, "x": self.core.x.tolist(),
                 "clipped": self.commands.clipped_count, "rejected": self.commands.rejected_count,
-                "stale": st.stale_count, "resends": st.resend_count, "ignored_older": st.older_count,
+                "stale": st.stale_count, "deadline_misses": st.deadline_misses,
+                "resends": st.resend_count, "ignored_older": st.older_count,
                 "ignored_newer": st.newer_count, "inside_workspace": self.workspace.inside,
                 "workspace_exits": self.workspace.exits, "finished": st.finished}
 

@@ -12,9 +12,17 @@ step its header stamp names (stamp 0 or wall-clock: the next step; see
 :mod:`blind_planner.scenario.goals`), and the policy
 carries it to the controller. A stamped goal sent ahead of its time keeps a lockstep run
 deterministic.
+
+Real time (``sim.real_time_factor`` > 0, docs/ARCHITECTURE.md §3 "Real time"): a step does not wait
+for the abstraction version its tick names (the newest one held stands in), the tick goes out at
+once, and the replan runs on a worker thread for the newest step
+(:class:`~blind_planner.nodes.worker.LatestJobWorker`); the controller takes the new policy at its
+next period.
 """
 
 from __future__ import annotations
+
+import threading
 
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
@@ -26,6 +34,7 @@ from blind_planner.cores.lockstep import StepJoiner
 from blind_planner.cores.planner import PlannerCore, status_level
 from blind_planner.nodes.common import DOCUMENT_QOS, LATCHED_QOS, STEP_QOS, run_node, subscribe_goal
 from blind_planner.nodes.lockstep import StepNode
+from blind_planner.nodes.worker import LatestJobWorker
 from blind_planner.topics import ABSTRACTION, GOAL_POSE, IDENTIFICATION_TICK, MARKERS, PLAN, PLANNER_TICK, POLICY, POSE
 from msg_adapters import encode_json, encode_planner_tick, pose_to_state, route_to_path
 from msg_adapters.errors import MessageError
@@ -43,8 +52,12 @@ class SspPlanner(StepNode, Node):
         self.core = PlannerCore(self.scenario, lam=lam)
         # step k: identification tick k, pose k if observed, and the abstraction version it names
         self.joiner = StepJoiner(self.dt_ns, ("identification",), pose_in_tick=True,
-                                 documents={"abstraction": ("identification", "abstraction_version")})
+                                 documents={"abstraction": ("identification", "abstraction_version")},
+                                 wait_for_documents=self.lockstep)
         self.last_used_abstraction = 0
+        #: real time: replans run on a worker thread (the newest step wins); the lock covers the core
+        self.core_lock = threading.Lock()
+        self.worker = None if self.lockstep else LatestJobWorker("replan", self._plan)
         self.policy_pub = self.create_publisher(String, POLICY, DOCUMENT_QOS)
         self.plan_pub = self.create_publisher(Path, PLAN, LATCHED_QOS)
         self.marker_pub = self.create_publisher(MarkerArray, MARKERS, LATCHED_QOS)
@@ -66,7 +79,8 @@ class SspPlanner(StepNode, Node):
             self.get_logger().error(f"rejected goal: {exc}")
             self.publish_status("warn", event="goal_rejected", reason=str(exc))
             return
-        reason, scheduled = self.core.request_goal(goal, stamp)
+        with self.core_lock:
+            reason, scheduled = self.core.request_goal(goal, stamp)
         if reason is not None:
             self.get_logger().error(f"rejected goal {goal.tolist()}: {reason}")
             self.publish_status("warn", event="goal_rejected", reason=reason, goal=goal.tolist())
@@ -98,22 +112,41 @@ class SspPlanner(StepNode, Node):
                                                           ("observed", "abstraction_version")), self.tick_pub)
 
     def _advance(self) -> None:
+        if self.worker is not None:
+            self.worker.raise_failure()   # a replan that crashed ends the node, as a callback would
         for step in self.joiner.ready():
             stamp = step.stamp
-            av, abstraction = step.versions["abstraction"], step.documents["abstraction"]
-            new_abstraction = av != self.last_used_abstraction
-            self.last_used_abstraction = av
-            out = self.core.step(stamp, step.pose, abstraction, new_abstraction)
-            if out.policy is not None:
-                self.policy_pub.publish(encode_json("blind_planner/policy", out.policy.to_dict()))
-                self.plan_pub.publish(route_to_path(self.core.route_points(abstraction, out.policy), stamp))
-                self.marker_pub.publish(abstraction_markers(abstraction, out.policy, stamp))
-            for e in out.events:
-                self.publish_status(status_level(e), stamp_ns=stamp, **e)
+            job = (stamp, step.pose, step.versions["abstraction"], step.documents["abstraction"])
+            if self.worker is None:
+                self._plan(job)
+            else:
+                self.worker.submit(job)
             version = self.core.policy.version if self.core.policy is not None else 0
             ptick = encode_planner_tick(NODE_NAME, stamp, version)
             self.tick_pub.publish(ptick)
             self.joiner.finish(step, [ptick])
+
+    def _plan(self, job: tuple) -> None:
+        """Step the core (replanning when it must) and publish a new policy with its route and markers.
+
+        Lockstep: inline, before the step's tick; real time: on the worker, for the newest step.
+        """
+        stamp, pose, av, abstraction = job
+        with self.core_lock:
+            new_abstraction = av != self.last_used_abstraction
+            self.last_used_abstraction = av
+            out = self.core.step(stamp, pose, abstraction, new_abstraction)
+        if out.policy is not None:
+            self.policy_pub.publish(encode_json("blind_planner/policy", out.policy.to_dict()))
+            self.plan_pub.publish(route_to_path(self.core.route_points(abstraction, out.policy), stamp))
+            self.marker_pub.publish(abstraction_markers(abstraction, out.policy, stamp))
+        for e in out.events:
+            self.publish_status(status_level(e), stamp_ns=stamp, **e)
+
+    def destroy_node(self) -> None:
+        if self.worker is not None:
+            self.worker.close()
+        super().destroy_node()
 
 
 def main(args=None) -> int:

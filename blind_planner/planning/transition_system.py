@@ -40,6 +40,8 @@ from collections.abc import Hashable, Iterable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 from scipy.spatial import cKDTree
 
 from blind_planner.errors import InvalidModelError, ShapeError
@@ -126,7 +128,8 @@ class TransitionSystem:
     MDP action labels are ``(tile_id, facet, intended successor tile id)``: a facet facing several
     smaller neighbours may carry one action per neighbour, so (tile, facet) alone is not unique.
     Per choice: ``choice_tile``, ``choice_facet``, ``choice_label`` ("certified", "uncertain" or
-    "blind") and ``intended_state`` (state index of tau(v_i, a)). ``d_obs`` (S,) in metres.
+    "blind"), ``intended_state`` (state index of tau(v_i, a)) and ``choice_time`` (s). ``d_obs`` (S,)
+    in metres.
     """
 
     def __init__(
@@ -137,7 +140,7 @@ class TransitionSystem:
         tile_ids: tuple,
         blind: np.ndarray,
         d_obs: np.ndarray,
-        choice_meta: Mapping[tuple, tuple[str, int]],
+        choice_meta: Mapping[tuple, tuple[str, int, float]],
         params: dict,
     ):
         self.mdp: MDP = mdp
@@ -151,6 +154,9 @@ class TransitionSystem:
         self.choice_facet: tuple = tuple(mdp.actions[k][1] for k in range(mdp.n_choices))
         self.choice_label: tuple = tuple(choice_meta[a][0] for a in mdp.actions)
         self.intended_state: np.ndarray = np.array([choice_meta[a][1] for a in mdp.actions], dtype=np.int64)
+        #: (C,) s, the time a choice takes whatever its outcome: an observed action's edge weight, a blind
+        #: action's T (the time cost: lambda, recovery_time and failure_cost are penalties, not time)
+        self.choice_time: np.ndarray = np.array([choice_meta[a][2] for a in mdp.actions], dtype=float)
         self.params: dict = params
 
     @property
@@ -187,6 +193,60 @@ class TransitionSystem:
         p = policy_evaluation(unit, pol, self.terminal_states)
         p[self.goal_state] = 1.0
         return np.where(np.isfinite(p), p, np.nan)
+
+    def expected_time(self, policy: SSPSolution | np.ndarray) -> np.ndarray:
+        """(S,) expected time (s) to a terminal (target or FAILURE) under ``policy`` with the time cost.
+
+        The same chain with every choice costing :attr:`choice_time` whatever its outcome: the edge
+        weight of an observed action, T of a blind action, also for an unintended or a boundary exit
+        (the exit takes about T, as in the recovery cost model); ``lambda d_obs``, ``recovery_time`` and
+        ``failure_cost`` are left out. So it is the SSP value with ``lambda = 0``, ``recovery_time = 0``
+        and ``failure_cost = 0`` in the recovery model. ``inf`` where the policy does not reach a terminal
+        almost surely; 0 at the terminals.
+        """
+        P = self.mdp.transition_matrix
+        timed = MDP.from_arrays(self.mdp.n_states, self.mdp.choice_state, P.indptr, P.indices, P.data,
+                                np.repeat(self.choice_time, np.diff(P.indptr)))
+        return policy_evaluation(timed, _policy_array(policy), self.terminal_states)
+
+    def failure_shares(self, policy: SSPSolution | np.ndarray, start_tile: Hashable) -> list[tuple[int, float, float]]:
+        """Where the failure probability of ``policy`` from ``start_tile`` comes from.
+
+        FAILURE is entered only through the boundary outcomes of blind actions, so
+        ``P(FAILURE | start) = sum_s N(start, s) P(FAILURE | s, pi(s))`` with ``N`` the expected numbers
+        of visits of the absorbing chain (its fundamental matrix row, ``N = (I - Q)^-1``, over the states
+        the policy can reach from the start). Returns ``[(choice, p_failure, share)]`` for every choice
+        with a positive share, largest share first (ties: lower choice index): ``p_failure`` is the
+        FAILURE probability of the choice when taken, ``share = N(start, s) p_failure``; the shares sum
+        to ``1 - success_probability[start]``. Empty when the start is a terminal or the policy does not
+        reach a terminal almost surely from it.
+        """
+        pol = _policy_array(policy)
+        if start_tile not in self.state_of or start_tile is FAILURE:
+            raise InvalidModelError(f"start tile {start_tile!r} is not a tile of this transition system")
+        s0 = self.state_of[start_tile]
+        terminal = set(self.terminal_states)
+        if s0 in terminal or not np.isfinite(self.success_probability(pol)[s0]):
+            return []
+        P = self.mdp.transition_matrix
+        reach, stack = {s0}, [s0]
+        while stack:
+            s = stack.pop()
+            row = P[int(pol[s])]
+            for j in row.indices[row.data > 0].tolist():
+                if j not in reach and j not in terminal:
+                    reach.add(j)
+                    stack.append(j)
+        states = np.array(sorted(reach), dtype=np.int64)
+        rows = P[pol[states]]                                  # (R, S): the chosen choices' distributions
+        Q = rows[:, states]
+        e = (states == s0).astype(float)
+        # N(start, .) over the reachable states: (I - Q)^T N = e_start (sparse: a route is a few tiles of many)
+        visits = np.atleast_1d(spla.spsolve(sp.csc_matrix((sp.identity(states.size) - Q).T), e))
+        p_fail = rows[:, [self.failure_state]].toarray().ravel()
+        out = [(int(pol[s]), float(p_fail[i]), float(visits[i] * p_fail[i]))
+               for i, s in enumerate(states.tolist()) if p_fail[i] > 0]
+        return sorted(out, key=lambda r: (-r[2], r[0]))
 
     def nominal_blind_sequence(
         self, policy: SSPSolution | np.ndarray, start_tile: Hashable, *, max_length: int | None = None
@@ -323,7 +383,7 @@ def build_transition_system(
         j = tile_state(a.successor_tile_id, f"{where} successor")
         cost = _nonneg(a.cost, f"{where}: cost")
         k = key_of(a.tile_id, a.facet, a.successor_tile_id)
-        meta[k] = (a.label, j)
+        meta[k] = (a.label, j, cost)
         choices.append(Choice(s, k, [j], [1.0], cost))
 
     for a in blind_actions:
@@ -361,7 +421,7 @@ def build_transition_system(
         if abs(total - 1.0) > PROBABILITY_SUM_TOL:
             raise InvalidModelError(f"{where}: outcome probabilities sum to {total!r}, must be 1")
         k = key_of(a.tile_id, a.facet, a.intended_tile_id)
-        meta[k] = ("blind", intended)
+        meta[k] = ("blind", intended, T)
         choices.append(Choice(s, k, succ, prob, cost))
 
     mdp = MDP.from_choices(S, choices)

@@ -231,7 +231,9 @@ class _Run:
                 tracker.end(RunResult.TIMEOUT, f"wall-clock limit of {wall_limit_s:g} s reached")
             else:
                 snap = tracker.progress()
-                self.line.update(format_progress(snap["sim_time_s"], snap["tile"], snap["mode"], snap["blind"]))
+                misses = snap.get("deadline_misses")
+                self.line.update(format_progress(snap["sim_time_s"], snap["tile"], snap["mode"], snap["blind"],
+                                                 "" if misses is None else f"deadline misses {misses}"))
                 continue
             self.t_end = time.monotonic()
             return  # ended here: nothing more will come
@@ -345,4 +347,8 @@ def summary_line(metrics: dict) -> str:
     parts += [f"traversal {s(metrics.get('traversal_time_s'))}", f"blind {s(metrics.get('blind_time_s'))}",
               f"blind tiles entered {metrics.get('blind_tiles_entered')}",
               f"final error {s(metrics.get('final_error_m'), ' m')}", f"wall {s(metrics.get('wall_time_s'))}"]
+    if metrics.get("real_time"):
+        misses = metrics.get("deadline_misses")
+        parts.append("deadline misses: not reported" if misses is None else
+                     f"deadline misses {misses}" + (" (commands late: NOT real-time clean)" if misses else ""))
     return "; ".join(parts)

@@ -25,9 +25,10 @@ metrics.json is compared); anything else (missing, interrupted, another scenario
 sweeps' runs too. A run that fails, or whose worker raises or dies, is a row with
 ``success = false`` and the reason; it never stops the sweep.
 
-``predicted_time_s`` is taken from metrics.json when the run reports one (a planner prediction of
-the traversal time); until then the column is empty, as is ``prediction_error_s`` (realised
-traversal time minus the predicted one).
+``predicted_time_s`` is taken from metrics.json (the first policy's expected time to the target
+under the time cost, docs/ARCHITECTURE.md §4.8); ``prediction_error_s`` is the realised traversal
+time minus it. Both are empty for a run that reports none (no policy, or a run folder written
+before the prediction existed).
 """
 
 from __future__ import annotations

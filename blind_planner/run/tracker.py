@@ -37,6 +37,9 @@ FAILURE_EVENTS = {
 }
 
 
+#: The fields of the controller's ``event: latency`` status kept in metrics.json (controller_latency).
+LATENCY_FIELDS = ("periods", "p50_ms", "p99_ms", "max_ms", "skipped", "forced", "real_time")
+
 #: The input topic whose rejections the gate's and simulator's status ``rejected`` counts.
 _INPUT_TOPIC = {"observation_gate": "ground_truth/pose", "quadrotor_sim": "cmd_vel"}
 
@@ -94,6 +97,12 @@ class RunTracker:
         self.rejections: dict[str, dict[str, int]] = {}
         self.pose_conflicts: dict[str, int] = {}
         self.node_status: dict[str, dict] = {}
+        #: the first policy's {stamp_ns, version, expected_time_s, success_probability}: metrics predicted_*
+        self.first_policy: dict | None = None
+        #: real time: steps whose applied command was not stamped for them (None: lockstep, not counted)
+        self.deadline_misses: int | None = None if float(scenario["sim.real_time_factor"]) > 0 else 0
+        #: the controller's per-period latency summary (its newest ``event: latency`` status)
+        self.controller_latency: dict | None = None
         self._last_status_payload: dict[str, dict] = {}
         self._pose_stamps = 0
         # The scenario's goal changes are known before the run, to the cores and to the record alike
@@ -215,6 +224,12 @@ class RunTracker:
         record = policy_view(doc)
         if not self._beyond_end(record["stamp_ns"]):
             self.views.add(record)
+            first = self.first_policy
+            if first is None or (record["stamp_ns"], record["version"]) < (first["stamp_ns"], first["version"]):
+                # the planner's prediction at the start: the first policy's expected time under the time cost
+                self.first_policy = {"stamp_ns": record["stamp_ns"], "version": record["version"],
+                                     "expected_time_s": doc.get("expected_time_s"),
+                                     "success_probability": doc.get("success_probability")}
 
     # -- status -----------------------------------------------------------------------------
 
@@ -232,6 +247,7 @@ class RunTracker:
         stamp = stamp if isinstance(stamp, int) and not isinstance(stamp, bool) else self.sim_now
         event = data.get("event")
         self._count_rejections(node, event, data, stamp)   # counts are cumulative: also after the end
+        self._note_timing(node, event, data)
         if stamp is not None and self._beyond_end(stamp):
             return
         message = str(data.get("message", ""))
@@ -267,7 +283,7 @@ class RunTracker:
             self.status_errors += 1
             self.events.emit("status_error", stamp, node=node, message=message, status_event=event)
         if event in FAILURE_EVENTS and not self.ended:
-            self.end(FAILURE_EVENTS[event], f"{node}: {message or event}", stamp)
+            self.end(FAILURE_EVENTS[event], f"{node}: {message or data.get('reason') or event}", stamp)
 
     def _count_rejections(self, node: str, event: Any, data: dict, stamp: int | None) -> None:
         """Keep each node's cumulative rejection counts (step nodes: ``event: counters`` with
@@ -292,6 +308,14 @@ class RunTracker:
                 self.events.emit("pose_conflict", stamp, node=node, count=conflicts)
             self.pose_conflicts[node] = max(self.pose_conflicts.get(node, 0), conflicts)
 
+    def _note_timing(self, node: str, event: Any, data: dict) -> None:
+        """Deadline misses (the simulator's cumulative count, real time) and the controller's latency."""
+        misses = data.get("deadline_misses")
+        if node == "quadrotor_sim" and isinstance(misses, int) and not isinstance(misses, bool):
+            self.deadline_misses = max(self.deadline_misses or 0, misses)
+        if node == "controller" and event == "latency":
+            self.controller_latency = {k: data.get(k) for k in LATENCY_FIELDS}
+
     def note_rejected(self, topic: str, reason: str) -> None:
         """Count a message the run monitor failed to decode; the first 20 are logged as events."""
         self.rejected_messages += 1
@@ -313,7 +337,8 @@ class RunTracker:
     def progress(self) -> dict:
         """Snapshot for the progress line."""
         return {"sim_time_s": None if self.sim_now is None else self.sim_now / 1e9, "tile": self._tile,
-                "mode": self._mode, "blind": self._last_observed is False}
+                "mode": self._mode, "blind": self._last_observed is False,
+                "deadline_misses": self.deadline_misses if float(self.scenario["sim.real_time_factor"]) > 0 else None}
 
     def metrics(self, **extra: Any) -> dict:
         """metrics.json content (``extra`` adds orchestrator facts: wall time, exit codes...)."""
@@ -333,6 +358,11 @@ class RunTracker:
             "result": result.value,
             "failure_reason": None if result.success else (self.failure_reason or result.value),
             "traversal_time_s": traversal,
+            # the first policy's expected time (s) from its start tile to a terminal under the time cost
+            # (docs/ARCHITECTURE.md §4.8) and its success probability: the planner's prediction at the start
+            "predicted_time_s": None if self.first_policy is None else self.first_policy["expected_time_s"],
+            "predicted_success_probability": None if self.first_policy is None
+            else self.first_policy["success_probability"],
             "blind_time_s": blind_steps * self.dt_ns / 1e9,
             "blind_steps": blind_steps,
             "blind_tiles_entered": self.blind_tiles_entered if self._have_ctrl else self.blind_box_entries,
@@ -347,6 +377,9 @@ class RunTracker:
             "rejected_messages": sum(n for counts in self.rejections.values() for n in counts.values()),
             "rejections": self.rejections,
             "pose_conflicts": sum(self.pose_conflicts.values()),
+            "real_time": float(self.scenario["sim.real_time_factor"]) > 0,
+            "deadline_misses": self.deadline_misses,
+            "controller_latency": self.controller_latency,
             "final_error_m": None if last is None else float(np.linalg.norm(last[1] - self.target_at(last[0]))),
             "final_position": None if last is None else last[1].tolist(),
             "sim_time_s": None if last is None else last[0] / 1e9,

@@ -55,19 +55,38 @@ DEFAULTS: dict[str, Any] = {
         # certified minimum exit speed, so the time bound is T = width / blind_exit_margin. Larger
         # than reachability.exit_margin because nothing corrects a blind crossing.
         "blind_exit_margin": 0.1,
+        # Time cost T of a blind action (docs/ARCHITECTURE.md §4.7): mean (the mean first-exit time of the
+        # rollouts of the schedule played, the ones that give the exit probabilities) | quantile (their upper
+        # time_quantile) | margin (the paper-like bound width / worst-case exit speed over Theta_reach, §9.8).
+        "blind_time": "mean",
+        "time_quantile": 0.9,
+        # A policy whose probability of reaching the goal tile (not FAILURE) is below this is refused
+        # (no_policy naming the risky blind actions; docs/ARCHITECTURE.md §4.8). 0 accepts every policy.
+        "min_success_probability": 0.9,
     },
     "reachability": {"exit_margin": 0.05, "side_margin": 0.05, "bounds_reference": "intersection"},
     # noise_model: auto (the position fit once the poses turn out noisy) | none (finite differences only);
     # max_velocity_error (m/s) and max_noisy_steps: readiness of the position fit
     # (blind_planner.models.identification, docs/ARCHITECTURE.md §4.3).
+    # bootstrap: the first (prior-less) identification, whose drift the robot cannot cancel for its first
+    # m + 1 steps; handover (its fit, once ready, is the prior of the tile the robot is in) | return (the
+    # same, but where the drift carried the robot farther from the goal it first drives back, into the
+    # start tile or as close to the goal as it started, unless the way back stalls) | start_tile (its
+    # model is given to the start tile; the behaviour before issue 11). docs/ARCHITECTURE.md §4.3.
     "identification": {"min_samples": 6, "excitation_amplitude": 1.0, "max_condition": 1.0e3,
                        "refit_while_driving": False, "noise_model": "auto", "max_velocity_error": 0.15,
-                       "max_noisy_steps": 200},
+                       "max_noisy_steps": 200, "bootstrap": "return"},
     # max_dropout_steps: consecutive missing poses in observed tiles bridged by dead reckoning
     # (blind_planner.cores.dead_reckoning); 0 = every missing pose is sight loss (the paper). 3 from
     # the loss figures (docs/RELIABILITY.md, docs/ARCHITECTURE.md §4.10): at 40 % loss 0 fails 10/10
     # runs, 3 succeeds 9/10 and 6 8/10; no effect without pose loss.
-    "control": {"rate_hz": 20.0, "blind_watchdog_s": 30.0, "max_dropout_steps": 3},
+    # realtime_wait_fraction: real time only; the longest a control period waits for its ticks, as a
+    # fraction of the wall period dt / real_time_factor (blind_planner.cores.realtime,
+    # docs/ARCHITECTURE.md §3 "Real time").
+    # final_approach: tile_invariant (bounded least squares that keeps the next state in the target tile,
+    # docs/ARCHITECTURE.md §4.9) | least_squares (the input box only; the behaviour before issue 11).
+    "control": {"rate_hz": 20.0, "blind_watchdog_s": 30.0, "max_dropout_steps": 3,
+                "realtime_wait_fraction": 0.5, "final_approach": "tile_invariant"},
     "sim": {
         "lockstep": True,
         "real_time_factor": 0.0,
@@ -109,9 +128,12 @@ _ENUMS = {
     "risk.estimator": ("rollout", "paper"),
     "risk.cost_model": ("recovery", "paper"),
     "risk.schedule": ("robust", "paper"),
+    "risk.blind_time": ("mean", "quantile", "margin"),
     "reachability.bounds_reference": ("intersection", "nearest"),
     "sim.tracking": ("kinematic", "dynamic"),
     "identification.noise_model": ("auto", "none"),
+    "identification.bootstrap": ("handover", "return", "start_tile"),
+    "control.final_approach": ("tile_invariant", "least_squares"),
 }
 _POSITIVE = ("target_tolerance", "partition.coarse_size", "partition.h_min", "exploration.C_u",
              "exploration.beta_u", "control.rate_hz", "control.blind_watchdog_s", "sim.max_sim_time",
@@ -297,6 +319,12 @@ def validate(raw: Any, source: str = "") -> dict:
     check(_BOOLS, lambda v: isinstance(v, bool), "must be true or false")
     check(("gate.drop_probability",), lambda v: _is_number(v) and 0 <= v < 1, "must be a probability in [0, 1)")
     check(("exploration.p_prior",), lambda v: _is_number(v) and 0 < v < 1, "must be a probability in (0, 1)")
+    check(("risk.time_quantile",), lambda v: _is_number(v) and 0 < v <= 1,
+          "must be a quantile level in (0, 1] (0.9: the time 90 % of the rollouts' exits stay within)")
+    check(("risk.min_success_probability",), lambda v: _is_number(v) and 0 <= v <= 1,
+          "must be a probability in [0, 1] (0 accepts every policy)")
+    check(("control.realtime_wait_fraction",), lambda v: _is_number(v) and 0 < v <= 1,
+          "must be a fraction of the control period in (0, 1]")
     check(("reachability.exit_margin",), lambda v: not _is_number(v) or v > 0,
           "must be positive (the strict '>' of eq. reachOriginal1 needs a margin)")
     sim = sc.get("sim") if isinstance(sc.get("sim"), dict) else {}

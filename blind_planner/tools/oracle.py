@@ -1,0 +1,552 @@
+"""Evaluation oracle: what the simulator's TRUE dynamics allow in a scenario (never used by the planner).
+
+``python -m blind_planner.tools.oracle --scenario FILE [--set KEY=VALUE ...] [--partition initial|finest]
+[--cells N] [--json]`` answers two questions that tell a planner failure from an impossible scenario
+(docs/ARCHITECTURE.md §7.4):
+
+(a) **Does the tile abstraction admit a path from the start tile to the target tile?** Every facet of
+    every tile of the scenario's initial partition (``--partition finest``: every tile refined to
+    ``partition.h_min``, the finest partition the planner can reach) is certified with the true
+    linearisation at the tile centre by the planner's own machinery for identified tiles (paper eqs.
+    reachOriginal1-4, :func:`blind_planner.reach.facet.facet_reachability` with the scenario's margins
+    and the within-tile remainder, as :class:`~blind_planner.abstraction.builder.AbstractionBuilder`
+    does), reusing :func:`blind_planner.tools.reachability_map.case_study_models`. Blind tiles are
+    certified the same way with the exit margin ``risk.blind_exit_margin``: with the model known exactly
+    Theta of eq. bigOptimization shrinks to one model (radii 0) and its vertex conditions are these
+    (the open-loop execution is taken to follow the certificate, as the planner's nominal model does).
+    A Dijkstra search over certified facets (weights: the exit-time bounds of paper §III-C) gives the
+    path; without one, the *blocking facets* are the uncertified facets from the tiles reachable from
+    the start to tiles that are not, those leading to a tile from which the target is reachable first.
+(b) **A lower bound on the continuous minimum time** from the start into the target tolerance ball,
+    from the true velocity sets ``V(x) = {f(x) + g(x) u : u in the input box}``
+    (:func:`min_time_lower_bound`; why it is a lower bound is in its docstring).
+"""
+
+from __future__ import annotations
+
+import argparse
+import heapq
+import itertools
+import json
+import math
+import sys
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from blind_planner.abstraction.builder import AbstractionBuilder
+from blind_planner.errors import ConfigError, ShapeError
+from blind_planner.geometry.boxes import Box, barycentric_weights, kuhn_permutations
+from blind_planner.geometry.partition import Partition
+from blind_planner.models.true_dynamics import ControlAffineDynamics
+from blind_planner.reach.edge_weights import certified_time_bound
+from blind_planner.reach.facet import facet_reachability, input_norm_max, tile_remainder
+from blind_planner.scenario.config import Scenario
+from blind_planner.tools.reachability_map import case_study_models
+
+PARTITIONS = ("initial", "finest")
+#: Grid cells along the longest workspace axis for the time bound (n <= 2; n = 3 uses a third of it):
+#: 160 cells put a node every 5 cm on ci_small and every 10 cm on the case study (about a second).
+DEFAULT_CELLS = 160
+#: Level bands of the potential in the time bound: refining them can only raise the bound
+#: (:func:`min_time_lower_bound`); 1000 leaves it within a fraction of a percent of the limit.
+DEFAULT_BANDS = 1000
+#: Speed (m/s) below which a grid edge of the potential's Dijkstra graph counts as this slow: keeps every
+#: node reachable (a finite, continuous potential); regions that need it add nothing to the bound
+#: since their velocity along the potential's gradient is at most this.
+SPEED_FLOOR = 1e-3
+
+
+def facet_name(k: int) -> str:
+    """``-x1``, ``+x1``, ``-x2``, ... for facet ``k = 2 axis + side``."""
+    return f"{'-+'[k % 2]}x{k // 2 + 1}"
+
+
+# --------------------------------------------------------------------------------------------
+# (a) the tile abstraction under the true dynamics
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TrueTileCertificates:
+    """Facet certificates of every tile under the true linearisation (shapes: T tiles, 2n facets).
+
+    ``feasible`` (T, 2n): certified; ``robustness`` (T, 2n): the worst vertex's max-min slack ``t*``
+    beyond the margins (m/s; negative: the facet fails by that much); ``time_bound`` (T, 2n): the exit-time
+    bound (s, inf where not certified); ``blind`` (T,): blind tiles.
+    """
+
+    partition: Partition
+    ids: list[int]
+    feasible: np.ndarray
+    robustness: np.ndarray
+    time_bound: np.ndarray
+    blind: np.ndarray
+
+    def row(self, tile_id: int) -> int:
+        return self.ids.index(tile_id)
+
+
+def scenario_partition(scenario: Scenario, which: str = "initial") -> Partition:
+    """The planner's initial partition (coarse grid, blind boxes and the start-target segment refined),
+    or with ``which="finest"`` every tile refined to ``partition.h_min``."""
+    if which not in PARTITIONS:
+        raise ConfigError("--partition", f"expected one of {PARTITIONS}, got {which!r}")
+    partition = AbstractionBuilder(scenario).partition
+    if which == "finest":
+        partition.refine_regions([scenario.workspace], float(scenario["partition.h_min"]))
+    return partition
+
+
+def certify_true_tiles(scenario: Scenario, partition: Partition,
+                       dynamics: ControlAffineDynamics | None = None) -> TrueTileCertificates:
+    """Certify every facet of every tile with the true linearisation at its centre (paper eqs.
+    reachOriginal1-4; the builder's margins and remainder; blind tiles with ``risk.blind_exit_margin``)."""
+    dyn = scenario.dynamics() if dynamics is None else dynamics
+    ids = partition.tile_ids()
+    lo = np.array([partition.box(t).lo for t in ids])
+    hi = np.array([partition.box(t).hi for t in ids])
+    blind = np.array([partition.is_blind(t) for t in ids], dtype=bool)
+    models = case_study_models(lo, hi, dyn)      # the true linearisations at the tile centres
+    input_box = scenario.input_box
+    rem = tile_remainder(lo, hi, models.x_ref, input_box, float(scenario["lipschitz.L_df"]),
+                         float(scenario["lipschitz.L_g"]))
+    exit_margin = np.where(blind, float(scenario["risk.blind_exit_margin"]),
+                           float(scenario["reachability.exit_margin"]))
+    fr = facet_reachability(lo, hi, models, input_box, exit_margin=exit_margin,
+                            side_margin=float(scenario["reachability.side_margin"]), remainder=rem)
+    times = certified_time_bound(lo, hi, fr.exit_speed_guaranteed)
+    return TrueTileCertificates(partition, ids, fr.feasible, np.min(fr.vertex_robustness, axis=-1),
+                                np.where(fr.feasible, times, np.inf), blind)
+
+
+def _edges(cert: TrueTileCertificates):
+    """``(tile, facet, neighbour, certified)`` for every facet with a neighbour."""
+    p = cert.partition
+    for i, t in enumerate(cert.ids):
+        for k in range(2 * p.n):
+            for nb in p.neighbors(t, k):
+                yield t, k, nb.tile_id, bool(cert.feasible[i, k])
+
+
+def _closure(seeds: set[int], step: dict[int, set[int]]) -> set[int]:
+    seen, todo = set(seeds), list(seeds)
+    while todo:
+        for nxt in step.get(todo.pop(), ()):
+            if nxt not in seen:
+                seen.add(nxt)
+                todo.append(nxt)
+    return seen
+
+
+@dataclass
+class TilePathResult:
+    """(a): ``path`` (tile, facet taken, next tile, time bound) from start to target, or the blocking facets."""
+
+    start_tile: int
+    target_tile: int
+    feasible: bool
+    path: list[dict] = field(default_factory=list)
+    path_time_bound_s: float = math.inf
+    blocking_facets: list[dict] = field(default_factory=list)
+
+
+def tile_path(cert: TrueTileCertificates, start_tile: int, target_tile: int) -> TilePathResult:
+    """Dijkstra over certified facets (weights: exit-time bounds); the blocking facets when no path exists.
+
+    Every certified facet leads to each neighbour across it (optimistic where a facet faces several:
+    the abstraction treats those as uncertain, paper §III-C). Blocking facets: uncertified facets from a
+    tile reachable from the start to one that is not, sorted by whether the target is reachable from the
+    neighbour, then by how little they fail.
+    """
+    p = cert.partition
+    res = TilePathResult(start_tile, target_tile, start_tile == target_tile)
+    if res.feasible:
+        res.path_time_bound_s = 0.0
+        return res
+    fwd: dict[int, set[int]] = {}
+    back: dict[int, set[int]] = {}
+    out: dict[int, list[tuple[float, int, int]]] = {}
+    all_edges = list(_edges(cert))
+    for t, k, nb, ok in all_edges:
+        if ok:
+            fwd.setdefault(t, set()).add(nb)
+            back.setdefault(nb, set()).add(t)
+            out.setdefault(t, []).append((float(cert.time_bound[cert.row(t), k]), k, nb))
+    dist = {start_tile: 0.0}
+    prev: dict[int, tuple[int, int]] = {}
+    heap = [(0.0, start_tile)]
+    while heap:
+        d, t = heapq.heappop(heap)
+        if d > dist.get(t, math.inf) or t == target_tile:
+            continue
+        for w, k, nb in sorted(out.get(t, [])):
+            if d + w < dist.get(nb, math.inf):
+                dist[nb], prev[nb] = d + w, (t, k)
+                heapq.heappush(heap, (d + w, nb))
+    if target_tile in dist:
+        steps, t = [], target_tile
+        while t != start_tile:
+            src, k = prev[t]
+            steps.append({"tile": src, "box": p.box(src).bounds(), "facet": facet_name(k), "to": t,
+                          "blind": bool(cert.blind[cert.row(src)]),
+                          "time_bound_s": float(cert.time_bound[cert.row(src), k])})
+            t = src
+        res.feasible, res.path, res.path_time_bound_s = True, steps[::-1], float(dist[target_tile])
+        return res
+    reach = _closure({start_tile}, fwd)
+    coreach = _closure({target_tile}, back)
+    blocking = {}
+    for t, k, nb, ok in all_edges:
+        if ok or t not in reach or nb in reach:
+            continue
+        key = (t, k)
+        entry = blocking.setdefault(key, {
+            "tile": t, "box": p.box(t).bounds(), "facet": facet_name(k), "neighbours": [],
+            "fails_by_mps": float(-cert.robustness[cert.row(t), k]), "leads_to_target": False})
+        entry["neighbours"].append(nb)
+        entry["leads_to_target"] = entry["leads_to_target"] or nb in coreach
+    res.blocking_facets = sorted(blocking.values(), key=lambda b: (not b["leads_to_target"], b["fails_by_mps"],
+                                                                   b["tile"], b["facet"]))
+    return res
+
+
+# --------------------------------------------------------------------------------------------
+# (b) a lower bound on the continuous minimum time
+# --------------------------------------------------------------------------------------------
+
+
+def support(F: np.ndarray, G: np.ndarray, p: np.ndarray, input_box: Box) -> np.ndarray:
+    """``max_u p . (f + g u)`` over the input box: ``p . f + sum_j max(q_j lo_j, q_j hi_j)``, ``q = g^T p``.
+
+    ``F`` (..., n), ``G`` (..., n, m), ``p`` (..., n) broadcast together; the support function of the
+    velocity set (for a unit ``p``: the largest speed along ``p``).
+    """
+    q = np.einsum("...ij,...i->...j", G, p)
+    return np.einsum("...i,...i->...", F, p) + np.sum(np.maximum(q * input_box.lo, q * input_box.hi), axis=-1)
+
+
+def speed_along(F: np.ndarray, G: np.ndarray, d: np.ndarray, input_box: Box) -> np.ndarray:
+    """Largest ``s`` with ``s d`` in the velocity set ``{f + g u : u in the input box}`` (m/s; ``-inf`` if none).
+
+    ``F`` (P, n), ``G`` (P, n, m), ``d`` (P, n) unit directions. For a square, well-conditioned ``g``:
+    ``u(s) = g^-1 (s d - f)`` is affine in ``s``, so the box gives an interval of ``s``. Elsewhere the
+    support function along ``d`` (:func:`support`, never smaller) stands in: the potential it gives is
+    still a valid one for :func:`min_time_lower_bound`, only the bound is looser.
+    """
+    out = support(F, G, d, input_box)
+    if G.shape[-1] != G.shape[-2]:
+        return out
+    ok = np.linalg.cond(G) < 1e12
+    if not np.any(ok):
+        return out
+    a = np.linalg.solve(G[ok], d[ok][..., None])[..., 0]       # du/ds
+    b = np.linalg.solve(G[ok], F[ok][..., None])[..., 0]       # u = s a - b
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_lo = (input_box.lo + b) / a
+        t_hi = (input_box.hi + b) / a
+    upper = np.where(a > 0, t_hi, np.where(a < 0, t_lo, np.inf))
+    lower = np.where(a > 0, t_lo, np.where(a < 0, t_hi, -np.inf))
+    inside = np.all((a != 0) | ((input_box.lo <= -b) & (-b <= input_box.hi)), axis=-1)
+    s_max = np.min(upper, axis=-1)
+    s_min = np.max(lower, axis=-1)
+    out[ok] = np.where(inside & (s_min <= s_max), s_max, -np.inf)
+    return out
+
+
+@dataclass(frozen=True)
+class TimeBound:
+    """(b): ``lower_bound_s``, the larger of the potential's and the directions' bounds (inf: no trajectory).
+
+    ``potential_bound_s`` from the Dijkstra potential, ``direction_bound_s`` from the best linear potential
+    ``d . x`` (``direction`` d); ``blocked_level_s``: the potential's first band that cannot be crossed.
+    """
+
+    lower_bound_s: float
+    potential_bound_s: float
+    direction_bound_s: float
+    direction: list[float]
+    grid_h: list[float]
+    nodes: int
+    bands: int
+    potential_start_s: float
+    potential_end_s: float
+    blocked_level_s: float | None
+
+
+def _grid(workspace: Box, cells: int) -> tuple[list[np.ndarray], np.ndarray]:
+    n = workspace.n
+    longest = float(np.max(workspace.size))
+    per_axis = max(2, cells if n <= 2 else max(2, cells // 3))
+    counts = [max(2, int(math.ceil(per_axis * s / longest)) + 1) for s in workspace.size]
+    axes = [np.linspace(lo, hi, c) for lo, hi, c in zip(workspace.lo, workspace.hi, counts)]
+    return axes, np.array([a[1] - a[0] for a in axes])
+
+
+def _band_sum(levels: np.ndarray, sup: np.ndarray) -> tuple[float, int | None]:
+    """``sum_k (l_{k+1} - l_k) / S_k`` and the first band with ``S_k <= 0`` (then the sum is inf)."""
+    bad = np.flatnonzero(~(sup > 0))
+    if bad.size:
+        return math.inf, int(bad[0])
+    return float(np.sum(np.diff(levels) / sup)), None
+
+
+def _directions(n: int, start: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Unit directions of the linear potentials: every 5 degrees in the plane, else the axes and 64 seeded
+    random ones; the start-to-target direction always."""
+    if n == 1:
+        dirs = np.array([[1.0], [-1.0]])
+    elif n == 2:
+        ang = np.deg2rad(np.arange(0.0, 360.0, 5.0))
+        dirs = np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    else:
+        rnd = np.random.default_rng(0).normal(size=(64, n))
+        dirs = np.vstack([np.eye(n), -np.eye(n), rnd / np.linalg.norm(rnd, axis=1, keepdims=True)])
+    seg = target - start
+    if np.linalg.norm(seg) > 0:
+        dirs = np.vstack([dirs, seg / np.linalg.norm(seg)])
+    return dirs
+
+
+def min_time_lower_bound(dynamics: ControlAffineDynamics, workspace: Box, input_box: Box, start, target,
+                         tolerance: float, L_df: float, L_g: float, cells: int = DEFAULT_CELLS,
+                         bands: int = DEFAULT_BANDS) -> TimeBound:
+    """A lower bound on the time any trajectory of ``xdot = f(x) + g(x) u`` (u in the input box) that
+    stays in ``workspace`` needs from ``start`` into the ball of radius ``tolerance`` about ``target``.
+
+    Why it is a lower bound. Let ``phi`` be any continuous function on the workspace, affine on each
+    cell ``S`` of some subdivision (gradient ``p_S``). Along a trajectory, ``d/dt phi(x(t)) <= max_S
+    p_S . xdot <= max_S sigma_S`` a.e., with ``sigma_S`` an upper bound of ``max_{x in S, u} p_S . (f(x) +
+    g(x) u)`` over the cells ``S`` containing ``x(t)``. Cut the values between ``phi(start)`` and
+    ``phi_end <= min of phi over the ball`` into bands ``[l_k, l_{k+1}]``. To end in the ball the
+    trajectory crosses every band, and between its last visit of level ``l_k`` before first reaching
+    ``l_{k+1}`` and that first visit it stays inside band ``k``; these intervals are disjoint, and each
+    lasts at least ``(l_{k+1} - l_k) / S_k`` with ``S_k`` the largest ``sigma_S`` over cells meeting the
+    band (if ``S_k <= 0`` the band cannot be crossed: the bound is infinite). Summing gives
+    ``T >= sum_k (l_{k+1} - l_k) / S_k`` for every such ``phi``; refining the bands only raises it, and
+    it is tight when ``phi`` is near the minimum-time function (``sigma_S`` near 1). Two families:
+
+    * the *potential*: a Dijkstra approximation of the minimum-time function from the start on a grid
+      (16-neighbour stencil in the plane, 26 in space; each edge at the smaller of its end points'
+      speeds along it, :func:`speed_along`, slower than :data:`SPEED_FLOOR` counted as that; a second
+      potential takes the support function along the edge instead, the larger bound is kept),
+      interpolated on the grid's Kuhn simplices. Its interpolation overshoots where the minimum-time
+      function has kinks across the simplices, so its ``sigma_S`` reach 1.3-3 there;
+    * *linear* potentials ``phi = d . x`` (:func:`_directions`), whose bands are slabs: exact for constant
+      dynamics and near-exact for straight optimal paths.
+
+    ``sigma_S``: the support function of the velocity set (:func:`support`) at the grid nodes of the cell
+    (the simplex's vertices; for a slab every node within ``R`` of it) plus ``|p_S| (max ||Df|| + L_g
+    max ||u||) R``, ``R`` half the cell diagonal (every point of a Kuhn simplex is that close to one of
+    its vertices) and ``max ||Df||`` over the nodes plus ``L_df R``: rigorous given the scenario's
+    Lipschitz constants. ``phi_end``: for the potential, the smallest node value within ``tolerance``
+    plus a cell diagonal of the target (those nodes hold every vertex of every simplex meeting the
+    ball); for ``d . x``, ``d . target - tolerance``. The result is the larger of the two bounds.
+    """
+    start = np.asarray(start, dtype=float).reshape(-1)
+    target = np.asarray(target, dtype=float).reshape(-1)
+    n = workspace.n
+    if start.shape != (n,) or target.shape != (n,):
+        raise ShapeError(f"min_time_lower_bound: start and target must have shape ({n},), got "
+                         f"{start.shape} and {target.shape}")
+    axes, h = _grid(workspace, cells)
+    X = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, n)
+    F, G = dynamics.f(X), dynamics.g(X)
+    R = 0.5 * float(np.linalg.norm(h))
+    jac = dynamics.jacobian_f(X)
+    lip = float(np.max(np.linalg.norm(jac, ord=2, axis=(-2, -1)))) + L_df * R + L_g * input_norm_max(input_box)
+    pot, phi_start, phi_end, blocked = max(
+        (_potential_bound(X, F, G, axes, h, input_box, start, target, tolerance, lip * R, bands, speed)
+         for speed in (speed_along, support)), key=lambda r: r[0])
+    best, best_d = -math.inf, np.zeros(n)
+    for d in _directions(n, start, target):
+        lb = _direction_bound(X, F, G, d, h, R, input_box, start, target, tolerance, lip * R)
+        if lb > best:
+            best, best_d = lb, d
+    return TimeBound(float(max(pot, best)), float(pot), float(best), best_d.tolist(), h.tolist(), X.shape[0],
+                     bands, phi_start, phi_end, blocked)
+
+
+def _direction_bound(X, F, G, d, h, R, input_box, start, target, tolerance, lip_r) -> float:
+    """The band bound of ``phi = d . x``: slabs of width at least ``2 R``, each's sup over the nodes within
+    ``R`` of it (every point of the slab is within ``R`` of such a node) plus ``lip_r``."""
+    z0, z_end = float(d @ start), float(d @ target) - tolerance
+    if z_end <= z0:
+        return 0.0
+    z = X @ d
+    s = support(F, G, np.broadcast_to(d, X.shape), input_box) + lip_r
+    width = max(2.0 * R, 1e-12)
+    levels = np.linspace(z0, z_end, max(1, int(math.ceil((z_end - z0) / width))) + 1)
+    order = np.argsort(z, kind="stable")
+    z, s = z[order], s[order]
+    lo = np.searchsorted(z, levels[:-1] - R, side="left")
+    hi = np.searchsorted(z, levels[1:] + R, side="right")
+    sup = np.array([np.max(s[a:b]) if b > a else -math.inf for a, b in zip(lo, hi)])
+    return _band_sum(levels, sup)[0]
+
+
+def _potential_bound(X, F, G, axes, h, input_box, start, target, tolerance, lip_r, bands, edge_speed=speed_along):
+    """The band bound of the Dijkstra potential with edges at ``edge_speed``: ``(bound, phi(start), phi_end,
+    blocked level or None)``."""
+    n = X.shape[1]
+    N = X.shape[0]
+    counts = [a.size for a in axes]
+    index = np.arange(N).reshape(counts)
+    reach = 2 if n <= 2 else 1
+    rows, cols, weights = [], [], []
+    for off in itertools.product(range(-reach, reach + 1), repeat=n):
+        o = np.array(off)
+        if not np.any(o) or math.gcd(*np.abs(o).tolist()) != 1:
+            continue
+        src = index[tuple(slice(max(0, -v), c - max(0, v)) for v, c in zip(o, counts))].ravel()
+        dst = index[tuple(slice(max(0, v), c - max(0, -v)) for v, c in zip(o, counts))].ravel()
+        step = o * h
+        length = float(np.linalg.norm(step))
+        d = np.broadcast_to(step / length, (src.size, n))
+        speed = np.minimum(edge_speed(F[src], G[src], d, input_box), edge_speed(F[dst], G[dst], d, input_box))
+        rows.append(src)
+        cols.append(dst)
+        weights.append(length / np.maximum(speed, SPEED_FLOOR))
+    graph = csr_matrix((np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols))), shape=(N, N))
+    lo_ws = np.array([a[0] for a in axes])
+    source = int(np.argmin(np.linalg.norm(X - start, axis=1)))
+    phi = dijkstra(graph, directed=True, indices=source)
+    phi = np.where(np.isfinite(phi), phi, np.max(phi[np.isfinite(phi)]))
+    corner = np.clip(np.floor((start - lo_ws) / h), 0, np.array(counts) - 2).astype(int)
+    cell = Box(lo_ws + h * corner, lo_ws + h * (corner + 1))
+    bits = np.array([[(j >> a) & 1 for a in range(n)] for j in range(2**n)])
+    corner_nodes = np.array([index[tuple(corner + b)] for b in bits])
+    phi_start = float(barycentric_weights(cell, start) @ phi[corner_nodes])
+    near = np.linalg.norm(X - target, axis=1) <= tolerance + float(np.linalg.norm(h)) + 1e-12
+    phi_end = float(np.min(phi[near]))
+    if phi_end <= phi_start:
+        return 0.0, phi_start, phi_end, None
+    # Kuhn simplices: per cell and permutation, vertices v_0..v_n along the path of the permutation's axes.
+    cells_idx = np.stack(np.meshgrid(*[np.arange(c - 1) for c in counts], indexing="ij"), -1).reshape(-1, n)
+    strides = np.array([int(np.prod(counts[a + 1:])) for a in range(n)])
+    base = cells_idx @ strides
+    vmin_all, vmax_all, sigma_all = [], [], []
+    for perm in kuhn_permutations(n):
+        verts = [base]
+        for a in perm:
+            verts.append(verts[-1] + strides[a])
+        V = np.stack(verts, axis=1)                        # (cells, n+1) node indices
+        pv = phi[V]
+        p = np.zeros((base.size, n))
+        for k, a in enumerate(perm):
+            p[:, a] = (pv[:, k + 1] - pv[:, k]) / h[a]
+        sig = np.max(support(F[V], G[V], p[:, None, :], input_box), axis=1) + np.linalg.norm(p, axis=1) * lip_r
+        vmin_all.append(pv.min(axis=1))
+        vmax_all.append(pv.max(axis=1))
+        sigma_all.append(sig)
+    vmin, vmax, sigma = (np.concatenate(a) for a in (vmin_all, vmax_all, sigma_all))
+    keep = (vmax >= phi_start) & (vmin <= phi_end)
+    order = np.argsort(vmin[keep], kind="stable")
+    vmin, vmax, sigma = vmin[keep][order], vmax[keep][order], sigma[keep][order]
+    levels = np.linspace(phi_start, phi_end, bands + 1)
+    sup = np.full(bands, -math.inf)
+    for k in range(bands):
+        upto = np.searchsorted(vmin, levels[k + 1], side="right")
+        meets = vmax[:upto] >= levels[k]
+        if np.any(meets):
+            sup[k] = float(np.max(sigma[:upto][meets]))
+    total, bad = _band_sum(levels, sup)
+    return total, phi_start, phi_end, None if bad is None else float(levels[bad])
+
+
+# --------------------------------------------------------------------------------------------
+# Report
+# --------------------------------------------------------------------------------------------
+
+
+def _finite(v: float) -> float | None:
+    """JSON has no infinity: None stands for it."""
+    return float(v) if math.isfinite(v) else None
+
+
+def oracle(scenario: Scenario, partition: str = "initial", cells: int = DEFAULT_CELLS,
+           bands: int = DEFAULT_BANDS) -> dict:
+    """Both answers for ``scenario`` as a JSON-ready dict (see the module docstring)."""
+    dyn = scenario.dynamics()
+    part = scenario_partition(scenario, partition)
+    cert = certify_true_tiles(scenario, part, dyn)
+    path = tile_path(cert, part.locate(scenario.start), part.locate(scenario.target))
+    tb = min_time_lower_bound(dyn, scenario.workspace, scenario.input_box, scenario.start, scenario.target,
+                              float(scenario["target_tolerance"]), float(scenario["lipschitz.L_df"]),
+                              float(scenario["lipschitz.L_g"]), cells=cells, bands=bands)
+    return {
+        "scenario": scenario["name"], "partition": partition, "tiles": len(cert.ids),
+        "certified_facets": int(cert.feasible.sum()),
+        "start": scenario.start.tolist(), "target": scenario.target.tolist(),
+        "start_tile": path.start_tile, "target_tile": path.target_tile,
+        "feasible": path.feasible, "path": path.path,
+        "path_time_bound_s": _finite(path.path_time_bound_s),
+        "blocking_facets": path.blocking_facets,
+        "min_time_lower_bound_s": _finite(tb.lower_bound_s),
+        "time_bound": {"potential_bound_s": _finite(tb.potential_bound_s),
+                       "direction_bound_s": _finite(tb.direction_bound_s), "direction": tb.direction,
+                       "grid_h": tb.grid_h, "nodes": tb.nodes, "bands": tb.bands,
+                       "potential_start_s": tb.potential_start_s, "potential_end_s": tb.potential_end_s,
+                       "blocked_at_level_s": tb.blocked_level_s},
+    }
+
+
+def format_report(rep: dict) -> str:
+    """The human-readable table of :func:`oracle`'s result."""
+    def box(b):
+        return " x ".join(f"[{lo:g}, {hi:g}]" for lo, hi in b)
+
+    lines = [f"oracle (true dynamics; evaluation only): {rep['scenario']}",
+             f"partition {rep['partition']}: {rep['tiles']} tiles, {rep['certified_facets']} certified facets; "
+             f"start tile {rep['start_tile']}, target tile {rep['target_tile']}",
+             f"tile path: {'FEASIBLE' if rep['feasible'] else 'INFEASIBLE'}"]
+    if rep["feasible"]:
+        lines.append(f"  {len(rep['path'])} facets, sum of exit-time bounds {rep['path_time_bound_s']:.2f} s")
+        lines.append(f"  {'tile':>5}  {'box':<28} {'facet':<5} {'to':>5}  {'T bound [s]':>11}")
+        for s in rep["path"]:
+            lines.append(f"  {s['tile']:>5}  {box(s['box']):<28} {s['facet']:<5} {s['to']:>5}  "
+                         f"{s['time_bound_s']:>11.3f}{'  blind' if s['blind'] else ''}")
+    else:
+        lines.append(f"  blocking facets ({len(rep['blocking_facets'])}; first those whose neighbour reaches "
+                     "the target):")
+        lines.append(f"  {'tile':>5}  {'box':<28} {'facet':<5} {'fails by [m/s]':>14}  to target")
+        for b in rep["blocking_facets"]:
+            lines.append(f"  {b['tile']:>5}  {box(b['box']):<28} {b['facet']:<5} {b['fails_by_mps']:>14.3f}  "
+                         f"{'yes' if b['leads_to_target'] else 'no'}")
+    lb = rep["min_time_lower_bound_s"]
+    tb = rep["time_bound"]
+    def sec(v):
+        return "inf" if v is None else f"{v:.3f} s"
+
+    lines.append(f"continuous minimum time >= {'inf (no trajectory)' if lb is None else sec(lb)} "
+                 f"(potential {sec(tb['potential_bound_s'])}, best direction "
+                 f"({', '.join(f'{v:.2f}' for v in tb['direction'])}) {sec(tb['direction_bound_s'])}; "
+                 f"grid h {', '.join(f'{v:.3f}' for v in tb['grid_h'])} m, {tb['nodes']} nodes)")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m blind_planner.tools.oracle", description=__doc__.split("\n")[0])
+    parser.add_argument("--scenario", required=True, metavar="FILE", help="scenario YAML file")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY.PATH=VALUE",
+                        help="override one scenario value (YAML syntax); repeatable")
+    parser.add_argument("--partition", choices=PARTITIONS, default="initial",
+                        help="initial: the planner's initial partition (default); finest: every tile at h_min")
+    parser.add_argument("--cells", type=int, default=DEFAULT_CELLS,
+                        help=f"grid cells along the longest axis for the time bound (default {DEFAULT_CELLS})")
+    parser.add_argument("--json", action="store_true", help="print JSON instead of the table")
+    args = parser.parse_args(argv)
+    try:
+        scenario = Scenario.load(args.scenario, args.overrides)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    rep = oracle(scenario, args.partition, cells=args.cells)
+    print(json.dumps(rep, indent=2) if args.json else format_report(rep))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

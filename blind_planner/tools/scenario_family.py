@@ -1,0 +1,390 @@
+"""A seeded family of random scenarios for one dynamics, screened by the oracle and flown in process.
+
+``python -m blind_planner.tools.scenario_family --base config/case_study.yaml --count N --seed S --out DIR
+[--lambdas 1 300] [--jobs 1] [--set KEY=VALUE ...] [--partition initial|finest] [--cells N]``
+(``--out DIR --summary-only`` recomputes the summary of an existing table; docs/ARCHITECTURE.md §7.5; issue 11 item 6):
+
+1. **Generation** (:func:`generate_family`, seeded, deterministic). Every scenario keeps the base
+   scenario's dynamics and constants and draws a start (anywhere in the workspace down to
+   :data:`START_MARGIN` from the walls), a target (:data:`TARGET_MARGIN` from the walls, at least
+   :data:`MIN_SEPARATION` from the start) and one axis-aligned blind box on or near the segment
+   between them (its centre at a fraction :data:`BOX_ALONG` of the way, moved up to
+   :data:`BOX_OFFSET` across it; side lengths whole multiples of ``partition.h_min`` from
+   :data:`BOX_CELLS`, snapped to that grid and kept :data:`BOX_MARGIN` from the walls; start and
+   target at least ``h_min`` from it). Slots alternate between routes *against* and *with* the mean
+   drift of the true ``f`` over the workspace (sign of ``(target - start) . mean f``).
+2. **Screening** by the evaluation oracle (:mod:`blind_planner.tools.oracle`, from the true dynamics;
+   never seen by the planner): a candidate is kept only if the tile abstraction admits a path under
+   the true models and the continuous minimum-time bound is finite; otherwise the slot draws again.
+3. **Runs**: :func:`blind_planner.run.in_process.run_closed_loop` for every scenario and every lambda
+   (``--jobs`` processes; 1 runs in this process), one row each in ``DIR/family.csv`` written as the runs
+   end, and a summary (success rate per lambda, failure reasons, median ratio of traversal time to the
+   oracle bound) printed and written to ``DIR/family.json``. ``DIR/scenarios.json`` holds the generated
+   scenarios with their oracle figures as soon as they are known.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import csv
+import json
+import math
+import statistics
+import sys
+import time
+from collections import Counter
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from blind_planner.errors import ConfigError
+from blind_planner.geometry.boxes import Box
+from blind_planner.run.recording import write_json_atomic
+from blind_planner.scenario.config import Scenario, apply_overrides, read_yaml
+from blind_planner.tools.oracle import (
+    DEFAULT_CELLS,
+    PARTITIONS,
+    certify_true_tiles,
+    min_time_lower_bound,
+    scenario_partition,
+    tile_path,
+)
+
+#: Closest a start may be to a wall (m): starts "anywhere, including near the walls".
+START_MARGIN = 0.25
+#: Closest a target may be to a wall (m).
+TARGET_MARGIN = 0.5
+#: Least start-target distance (m), so a blind box fits between them.
+MIN_SEPARATION = 4.0
+#: Where along the start-target segment the blind box's centre is drawn (fraction of the way).
+BOX_ALONG = (0.3, 0.7)
+#: Largest offset (m) of the blind box's centre across the segment ("on or near" it).
+BOX_OFFSET = 1.0
+#: Side lengths of the blind box in multiples of ``partition.h_min`` (inclusive range).
+BOX_CELLS = (1, 3)
+#: Closest the blind box may be to a wall (m).
+BOX_MARGIN = 1.0
+#: Candidate draws per slot before the generation gives up.
+MAX_ATTEMPTS = 400
+DIRECTIONS = ("against", "with")
+CSV_COLUMNS = ("scenario_id", "direction", "start", "target", "blind_box", "lambda", "result", "failure_reason",
+               "traversal_time_s", "oracle_time_bound_s", "ratio", "oracle_path_time_bound_s", "sim_time_s",
+               "wall_time_s")
+
+
+@dataclass(frozen=True)
+class FamilyScenario:
+    """One generated, oracle-feasible scenario (``raw``: the scenario mapping before validation)."""
+
+    scenario_id: str
+    direction: str
+    start: list[float]
+    target: list[float]
+    blind_box: list[list[float]]
+    oracle_time_bound_s: float
+    oracle_path_time_bound_s: float
+    attempts: int
+    raw: dict
+
+
+def mean_drift(scenario: Scenario, points_per_axis: int = 33) -> np.ndarray:
+    """Mean of the true ``f`` over a grid of the workspace (generation only: it labels directions)."""
+    ws = scenario.workspace
+    axes = [np.linspace(lo, hi, points_per_axis) for lo, hi in zip(ws.lo, ws.hi)]
+    X = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, ws.n)
+    return np.mean(scenario.dynamics().f(X), axis=0)
+
+
+def _draw(rng: np.random.Generator, ws: Box, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One candidate ``(start, target, box lo, box hi)`` (not yet checked against the walls or the oracle)."""
+    start = rng.uniform(ws.lo + START_MARGIN, ws.hi - START_MARGIN)
+    target = rng.uniform(ws.lo + TARGET_MARGIN, ws.hi - TARGET_MARGIN)
+    seg = target - start
+    along = rng.uniform(*BOX_ALONG)
+    across = rng.normal(size=ws.n)
+    length = float(np.linalg.norm(seg))
+    if length > 0:
+        across -= (across @ seg) / length**2 * seg
+    norm = float(np.linalg.norm(across))
+    across = across / norm if norm > 0 else across
+    centre = start + along * seg + rng.uniform(-BOX_OFFSET, BOX_OFFSET) * across
+    size = h * rng.integers(BOX_CELLS[0], BOX_CELLS[1] + 1, size=ws.n)
+    lo = ws.lo + h * np.round((centre - size / 2 - ws.lo) / h)
+    return start, target, lo, lo + size
+
+
+def _candidate_problem(ws: Box, h: float, start, target, lo, hi, direction: str, drift: np.ndarray) -> str | None:
+    """Why a drawn candidate is refused before the oracle (None: keep it)."""
+    if np.linalg.norm(target - start) < MIN_SEPARATION:
+        return "separation"
+    if np.any(lo < ws.lo + BOX_MARGIN - 1e-9) or np.any(hi > ws.hi - BOX_MARGIN + 1e-9):
+        return "box_at_wall"
+    grown = Box(lo - h, hi + h)
+    if grown.contains(start) or grown.contains(target):
+        return "box_on_endpoint"
+    against = float((target - start) @ drift) < 0
+    if against != (direction == "against"):
+        return "direction"
+    return None
+
+
+def _rounded(v) -> list:
+    return np.round(np.asarray(v, dtype=float), 3).tolist()
+
+
+def oracle_figures(scenario: Scenario, partition: str = "initial", cells: int = DEFAULT_CELLS) -> dict:
+    """The oracle's tile-path answer and, only for a feasible path, its minimum-time lower bound."""
+    part = scenario_partition(scenario, partition)
+    cert = certify_true_tiles(scenario, part)
+    path = tile_path(cert, part.locate(scenario.start), part.locate(scenario.target))
+    out = {"feasible": path.feasible, "path_time_bound_s": path.path_time_bound_s, "time_bound_s": math.inf}
+    if path.feasible:
+        out["time_bound_s"] = min_time_lower_bound(
+            scenario.dynamics(), scenario.workspace, scenario.input_box, scenario.start, scenario.target,
+            float(scenario["target_tolerance"]), float(scenario["lipschitz.L_df"]),
+            float(scenario["lipschitz.L_g"]), cells=cells).lower_bound_s
+    return out
+
+
+def generate_family(base_raw: dict, count: int, seed: int, partition: str = "initial",
+                    cells: int = DEFAULT_CELLS, max_attempts: int = MAX_ATTEMPTS,
+                    on_scenario=None) -> tuple[list[FamilyScenario], dict]:
+    """``count`` oracle-feasible scenarios for the base scenario's dynamics, from ``seed``; and the counts
+    of refused candidates by reason. Slot ``i`` wants direction ``DIRECTIONS[i % 2]``; raises
+    :class:`RuntimeError` if a slot finds none in ``max_attempts`` draws."""
+    base = Scenario.from_dict(copy.deepcopy(base_raw))
+    ws = base.workspace
+    h = float(base["partition.h_min"])
+    drift = mean_drift(base)
+    rng = np.random.default_rng(seed)
+    refused: Counter = Counter()
+    family: list[FamilyScenario] = []
+    name = str(base_raw.get("name", "scenario"))
+    for i in range(count):
+        direction = DIRECTIONS[i % 2]
+        for attempt in range(1, max_attempts + 1):
+            start, target, lo, hi = _draw(rng, ws, h)
+            start, target, lo, hi = (np.round(v, 3) for v in (start, target, lo, hi))
+            why = _candidate_problem(ws, h, start, target, lo, hi, direction, drift)
+            if why is not None:
+                refused[why] += 1
+                continue
+            raw = copy.deepcopy(base_raw)
+            box = [[float(a), float(b)] for a, b in zip(lo, hi)]
+            raw.update(name=f"{name}_family_s{seed}_{i:03d}", start=_rounded(start), target=_rounded(target),
+                       blind_regions=[box])
+            raw.pop("goal_changes", None)
+            try:
+                scenario = Scenario.from_dict(raw)
+            except ConfigError:
+                refused["invalid"] += 1
+                continue
+            fig = oracle_figures(scenario, partition, cells)
+            if not fig["feasible"] or not math.isfinite(fig["time_bound_s"]):
+                refused["oracle_infeasible"] += 1
+                continue
+            member = FamilyScenario(f"{i:03d}", direction, raw["start"], raw["target"], box,
+                                    float(fig["time_bound_s"]), float(fig["path_time_bound_s"]), attempt, raw)
+            family.append(member)
+            if on_scenario is not None:
+                on_scenario(member)
+            break
+        else:
+            raise RuntimeError(f"slot {i} ({direction} the drift): no oracle-feasible scenario in "
+                               f"{max_attempts} draws")
+    return family, dict(sorted(refused.items()))
+
+
+def _run_one(raw: dict, lam: float) -> dict:
+    """One closed loop (``risk.lambda = lam``); the metrics the table needs and the wall time."""
+    from blind_planner.run.in_process import run_closed_loop  # loaded in the worker, not at import
+
+    wall0 = time.perf_counter()
+    res = run_closed_loop(Scenario.from_dict(raw, [f"risk.lambda={lam!r}"]))
+    m = res.metrics
+    return {"result": m["result"], "failure_reason": m["failure_reason"], "traversal_time_s": m["traversal_time_s"],
+            "sim_time_s": m.get("sim_time_s"), "wall_time_s": round(time.perf_counter() - wall0, 2)}
+
+
+def table_row(member: FamilyScenario, lam: float, run: dict) -> dict:
+    """One family.csv row; ``ratio`` = traversal time / oracle bound (successes only)."""
+    trav = run["traversal_time_s"]
+    ratio = None if trav is None or member.oracle_time_bound_s <= 0 else trav / member.oracle_time_bound_s
+    return {"scenario_id": member.scenario_id, "direction": member.direction, "start": json.dumps(member.start),
+            "target": json.dumps(member.target), "blind_box": json.dumps(member.blind_box), "lambda": lam,
+            "result": run["result"], "failure_reason": run["failure_reason"] or "", "traversal_time_s": trav,
+            "oracle_time_bound_s": round(member.oracle_time_bound_s, 4),
+            "ratio": None if ratio is None else round(ratio, 3),
+            "oracle_path_time_bound_s": round(member.oracle_path_time_bound_s, 4),
+            "sim_time_s": run["sim_time_s"], "wall_time_s": run["wall_time_s"]}
+
+
+def summarize(rows: list[dict], lambdas: list[float]) -> dict:
+    """Per lambda: runs, successes, success rate, failure reasons (result: reason), median traversal time
+    and median ratio to the oracle bound over the successes; the same split by direction."""
+    out = {}
+    for lam in lambdas:
+        mine = [r for r in rows if float(r["lambda"]) == float(lam)]
+        ok = [r for r in mine if r["result"] == "succeeded"]
+        ratios = [float(r["ratio"]) for r in ok if r["ratio"] not in (None, "")]
+        times = [float(r["traversal_time_s"]) for r in ok]
+        by_dir = {}
+        for d in DIRECTIONS:
+            sub = [r for r in mine if r["direction"] == d]
+            sub_ok = [r for r in sub if r["result"] == "succeeded"]
+            by_dir[d] = {"runs": len(sub), "successes": len(sub_ok),
+                         "median_ratio": _median([float(r["ratio"]) for r in sub_ok if r["ratio"] not in (None, "")])}
+        out[f"{float(lam):g}"] = {
+            "runs": len(mine), "successes": len(ok), "success_rate": len(ok) / len(mine) if mine else None,
+            "failures": dict(sorted(Counter(r["result"] for r in mine if r["result"] != "succeeded").items())),
+            "failure_reasons": {r["scenario_id"]: f"{r['result']}: {r['failure_reason']}" for r in mine
+                                if r["result"] != "succeeded"},
+            "median_traversal_time_s": _median(times), "median_ratio": _median(ratios),
+            "max_ratio": max(ratios) if ratios else None, "by_direction": by_dir}
+    return out
+
+
+def _median(values: list[float]) -> float | None:
+    return float(statistics.median(values)) if values else None
+
+
+def format_summary(summary: dict) -> str:
+    """The stdout table of :func:`summarize`."""
+    lines = []
+    for lam, s in summary.items():
+        rate = "n/a" if s["success_rate"] is None else f"{100 * s['success_rate']:.0f} %"
+        med = "n/a" if s["median_ratio"] is None else f"{s['median_ratio']:.2f}"
+        lines.append(f"lambda {lam}: {s['successes']}/{s['runs']} succeeded ({rate}), median traversal / oracle "
+                     f"bound {med} (median traversal {s['median_traversal_time_s']} s)")
+        for d, sd in s["by_direction"].items():
+            lines.append(f"  {d} the drift: {sd['successes']}/{sd['runs']}, median ratio {sd['median_ratio']}")
+        for result, n in s["failures"].items():
+            lines.append(f"  {n} x {result}")
+        for sid, reason in s["failure_reasons"].items():
+            lines.append(f"    scenario {sid}: {reason}")
+    return "\n".join(lines)
+
+
+def run_family(family: list[FamilyScenario], lambdas: list[float], out_dir: Path, jobs: int = 1,
+               log=None) -> list[dict]:
+    """Fly every scenario for every lambda; family.csv gets each row as it ends (in job order)."""
+    jobs_list = [(m, float(lam)) for m in family for lam in lambdas]
+    rows: list[dict] = []
+    with (out_dir / "family.csv").open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=CSV_COLUMNS)
+        writer.writeheader()
+        fh.flush()
+
+        def record(member: FamilyScenario, lam: float, run: dict) -> None:
+            row = table_row(member, lam, run)
+            rows.append(row)
+            writer.writerow(row)
+            fh.flush()
+            if log is not None:
+                log(f"[{len(rows)}/{len(jobs_list)}] {member.scenario_id} ({member.direction}) lambda {lam:g}: "
+                    f"{row['result']} {row['failure_reason']} t={row['traversal_time_s']} ratio={row['ratio']} "
+                    f"(wall {row['wall_time_s']} s)")
+
+        if jobs <= 1:
+            for member, lam in jobs_list:
+                record(member, lam, _run_one(member.raw, lam))
+        else:
+            with ProcessPoolExecutor(max_workers=jobs) as pool:
+                futures = [pool.submit(_run_one, m.raw, lam) for m, lam in jobs_list]
+                for (member, lam), fut in zip(jobs_list, futures):
+                    record(member, lam, fut.result())
+    return rows
+
+
+def read_rows(path: Path) -> list[dict]:
+    """family.csv back as rows (numbers as floats, empty cells as None)."""
+    def num(v: str):
+        return None if v == "" else float(v)
+
+    with path.open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    for r in rows:
+        for key in ("lambda", "traversal_time_s", "oracle_time_bound_s", "ratio", "oracle_path_time_bound_s",
+                    "sim_time_s", "wall_time_s"):
+            r[key] = num(r[key])
+    return rows
+
+
+def resummarize(out: Path) -> dict:
+    """Recompute the summary of ``out/family.csv`` (e.g. of a family stopped early) into family.json."""
+    rows = read_rows(out / "family.csv")
+    lambdas = list(dict.fromkeys(r["lambda"] for r in rows))
+    path = out / "family.json"
+    doc = json.loads(path.read_text()) if path.exists() else {}
+    doc.update(summary=summarize(rows, lambdas), runs_in_table=len(rows))
+    write_json_atomic(path, doc)
+    return doc["summary"]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m blind_planner.tools.scenario_family",
+                                 description=__doc__.split("\n")[0])
+    ap.add_argument("--base", metavar="FILE", help="base scenario YAML (its dynamics and constants)")
+    ap.add_argument("--count", type=int, help="oracle-feasible scenarios to generate")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", required=True, metavar="DIR")
+    ap.add_argument("--lambdas", type=float, nargs="+", default=[1.0, 300.0])
+    ap.add_argument("--jobs", type=int, default=1, help="closed-loop worker processes (1: in this process)")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY.PATH=VALUE",
+                    help="override one base-scenario value (YAML syntax); repeatable")
+    ap.add_argument("--partition", choices=PARTITIONS, default="initial", help="the oracle's partition")
+    ap.add_argument("--cells", type=int, default=DEFAULT_CELLS, help="the oracle's time-bound grid")
+    ap.add_argument("--summary-only", action="store_true",
+                    help="only recompute the summary of DIR/family.csv (e.g. of a family stopped early)")
+    args = ap.parse_args(argv)
+    if args.summary_only:
+        print(format_summary(resummarize(Path(args.out))))
+        return 0
+    if args.base is None or args.count is None:
+        ap.error("--base and --count are required (unless --summary-only)")
+    if args.count < 1 or args.jobs < 1:
+        print("error: --count and --jobs must be at least 1", file=sys.stderr)
+        return 2
+    try:
+        base_raw = read_yaml(args.base)
+        if not isinstance(base_raw, dict):
+            raise ConfigError("", f"{args.base} is not a mapping")
+        base_raw = apply_overrides(base_raw, args.overrides)
+        Scenario.from_dict(copy.deepcopy(base_raw))
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    def log(msg: str) -> None:
+        print(msg, file=sys.stderr, flush=True)
+
+    wall0 = time.perf_counter()
+    generated: list[dict] = []
+
+    def on_scenario(member: FamilyScenario) -> None:
+        generated.append({k: v for k, v in asdict(member).items() if k != "raw"})
+        write_json_atomic(out / "scenarios.json", generated)
+        log(f"scenario {member.scenario_id} ({member.direction}, {member.attempts} draws): start {member.start} "
+            f"target {member.target} box {member.blind_box} oracle bound {member.oracle_time_bound_s:.2f} s")
+
+    family, refused = generate_family(base_raw, args.count, args.seed, args.partition, args.cells,
+                                      on_scenario=on_scenario)
+    gen_wall = time.perf_counter() - wall0
+    rows = run_family(family, args.lambdas, out, args.jobs, log)
+    summary = summarize(rows, args.lambdas)
+    write_json_atomic(out / "family.json", {
+        "base": str(args.base), "overrides": args.overrides, "count": args.count, "seed": args.seed,
+        "lambdas": args.lambdas, "oracle_partition": args.partition, "refused_candidates": refused,
+        "generation_wall_s": round(gen_wall, 1), "wall_s": round(time.perf_counter() - wall0, 1),
+        "summary": summary})
+    print(format_summary(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,107 @@
+"""The evaluation oracle (blind_planner.tools.oracle): tile feasibility and the minimum-time lower bound
+under the true dynamics, on hand-made cases whose answers follow from the numbers, and on ci_small."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from blind_planner.run.in_process import run_closed_loop
+from blind_planner.scenario.config import Scenario
+from blind_planner.tools import oracle
+
+ROOT = Path(__file__).resolve().parents[1]
+CELLS = 60     # a coarse grid keeps these tests fast; the bound stays a bound at any resolution
+
+
+def constant_drift(drift, half_input, start, target, tolerance=0.2, extent=4.0) -> dict:
+    """``xdot = drift + u``, ``|u_i| <= half_input``: the velocity set is a box about the drift."""
+    return {"name": "constant_drift", "workspace": [[-extent, extent], [-extent, extent]],
+            "input_bounds": [[-half_input, half_input], [-half_input, half_input]],
+            "dynamics": {"f": [str(drift[0]), str(drift[1])], "g": [["1", "0"], ["0", "1"]]},
+            "lipschitz": {"L_df": 0.0, "L_g": 0.0}, "start": list(start), "target": list(target),
+            "target_tolerance": tolerance, "partition": {"coarse_size": 2.0, "h_min": 1.0},
+            "sim": {"max_sim_time": 10.0}}
+
+
+def box_minimum_time(drift, half_input, start, target, tolerance) -> float:
+    """Minimum time into the ball when the velocity set is the box ``drift +- half_input`` and the target
+    lies along one axis from the start: cover the distance less the tolerance at the top speed that way."""
+    delta = np.asarray(target, float) - np.asarray(start, float)
+    axis = int(np.flatnonzero(delta)[0])
+    assert np.count_nonzero(delta) == 1
+    top = drift[axis] + half_input if delta[axis] > 0 else half_input - drift[axis]
+    return (abs(delta[axis]) - tolerance) / top
+
+
+@pytest.mark.parametrize("drift, start, target", [
+    ((1.0, 0.0), (2.0, 0.5), (-2.0, 0.5)),     # against the drift: 1 m/s at most
+    ((1.0, 0.0), (-2.0, 0.5), (2.0, 0.5)),     # with it: 3 m/s
+    ((0.0, -1.5), (0.5, -3.0), (0.5, 2.5)),    # upward against a downward drift: 0.5 m/s
+])
+def test_time_bound_is_the_hand_computed_minimum_time_for_constant_drift(drift, start, target):
+    half, tol = 2.0, 0.2
+    s = Scenario.from_dict(constant_drift(drift, half, start, target, tol))
+    exact = box_minimum_time(drift, half, start, target, tol)
+    tb = oracle.min_time_lower_bound(s.dynamics(), s.workspace, s.input_box, s.start, s.target, tol, 0.0, 0.0,
+                                     cells=CELLS)
+    assert tb.lower_bound_s <= exact + 1e-9                   # a lower bound ...
+    assert tb.lower_bound_s >= exact - 1e-6                   # ... and here the exact one (a slab along the axis)
+    assert tb.potential_bound_s <= exact + 1e-9               # the potential's bound is valid too, if looser
+    assert tb.potential_bound_s > 0.4 * exact
+
+
+def test_constant_drift_tile_path_runs_against_the_drift_along_the_row():
+    s = Scenario.from_dict(constant_drift((1.0, 0.0), 2.0, (2.5, 0.5), (-2.5, 0.5)))
+    rep = oracle.oracle(s, cells=CELLS)
+    assert rep["feasible"] and rep["path"]
+    assert all(step["facet"] == "-x1" for step in rep["path"])
+    assert rep["path"][-1]["to"] == rep["target_tile"]
+    assert not rep["blocking_facets"]
+    # the path's time bounds cover the tiles at no more than the top speed (1 m/s against the drift)
+    assert rep["path_time_bound_s"] >= rep["min_time_lower_bound_s"]
+
+
+def test_drift_beyond_the_input_authority_is_infeasible_and_names_the_blocking_facets():
+    # xdot1 = -3 + u1 with |u1| <= 1: nothing moves toward +x1, so the target on the right is out of reach.
+    s = Scenario.from_dict(constant_drift((-3.0, 0.0), 1.0, (-2.5, 0.5), (2.5, 0.5)))
+    part = oracle.scenario_partition(s)
+    cert = oracle.certify_true_tiles(s, part)
+    start_tile, target_tile = part.locate(s.start), part.locate(s.target)
+    res = oracle.tile_path(cert, start_tile, target_tile)
+    assert not res.feasible and not res.path
+    blocking = {(b["tile"], b["facet"]) for b in res.blocking_facets}
+    assert (start_tile, "+x1") in blocking
+    for b in res.blocking_facets:
+        k = 2 * (int(b["facet"][2:]) - 1) + (b["facet"][0] == "+")
+        assert not cert.feasible[cert.row(b["tile"]), k]          # blocking facets are the uncertified ones
+        assert b["fails_by_mps"] > 0
+    # every +x1 facet fails by the authority gap: at least 3 - 1 = 2 m/s beyond the exit margin
+    plus_x1 = [b for b in res.blocking_facets if b["facet"] == "+x1"]
+    assert min(b["fails_by_mps"] for b in plus_x1) >= 2.0
+    tb = oracle.min_time_lower_bound(s.dynamics(), s.workspace, s.input_box, s.start, s.target, 0.2, 0.0, 0.0,
+                                     cells=CELLS)
+    assert tb.lower_bound_s == np.inf
+
+
+def test_cli_prints_json_and_the_table(tmp_path, capsys):
+    path = tmp_path / "drift.yaml"
+    path.write_text(yaml.safe_dump(constant_drift((1.0, 0.0), 2.0, (2.5, 0.5), (-2.5, 0.5))))
+    assert oracle.main(["--scenario", str(path), "--json", "--cells", "40"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["feasible"] is True and rep["min_time_lower_bound_s"] > 0
+    assert oracle.main(["--scenario", str(path), "--cells", "40", "--set", "target=[2.5, 2.5]"]) == 0
+    text = capsys.readouterr().out
+    assert "tile path: FEASIBLE" in text and "continuous minimum time >=" in text
+    assert oracle.main(["--scenario", str(tmp_path / "missing.yaml")]) == 2
+
+
+def test_ci_small_bound_is_below_the_closed_loop_time():
+    s = Scenario.load(ROOT / "config" / "ci_small.yaml")
+    run = run_closed_loop(s)
+    assert run.result.success
+    rep = oracle.oracle(s, cells=CELLS)
+    assert rep["feasible"]
+    assert 0 < rep["min_time_lower_bound_s"] <= run.metrics["traversal_time_s"]
