@@ -57,6 +57,10 @@ def test_run_succeeds_through_the_blind_region(runs):
     assert metrics["success"] is True and metrics["result"] == "succeeded"
     assert metrics["blind_tiles_entered"] >= 1 and metrics["blind_time_s"] > 0     # lambda = 1 route
     assert set(metrics["node_exit_codes"].values()) == {0}
+    # every step node reports its per-step time (lockstep: the step's compute and publishing)
+    for node in ("identification", "ssp_planner", "controller"):
+        lat = metrics["step_latency"][node]
+        assert lat["real_time"] is False and lat["periods"] > 0 and 0 < lat["p50_ms"] <= lat["max_ms"]
 
 
 def test_gate_blinded_the_controller(runs):

@@ -271,8 +271,11 @@ def test_monitor_matching_late_still_gets_the_record_streams_once(scenario, tmp_
         for k in range(3, 5):    # live: reaches both subscriptions
             state_pub.publish(state(k))
         assert _spin_until(executor, lambda: monitor.received[topic] == 5, 10.0), monitor.received
+        status_topic = monitor.resolve_topic_name(topics.STATUS)
+        # the status subscriptions may match a little after controller_state's (discovery order)
+        assert _spin_until(executor, lambda: monitor.received[status_topic] >= 1, 10.0), monitor.received
         executor.spin_once(timeout_sec=0.3)
-        assert monitor.received[topic] == 5 and monitor.received[monitor.resolve_topic_name(topics.STATUS)] == 1
+        assert monitor.received[topic] == 5 and monitor.received[status_topic] == 1
         assert tracker.tiles_visited == [20 + k for k in range(5)] and tracker.replans == 1
         monitor.close()
         tracker.close()

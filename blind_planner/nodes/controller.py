@@ -29,10 +29,10 @@ from std_msgs.msg import String
 from blind_planner.abstraction.document import Policy
 from blind_planner.cores.controller import ControllerCore, status_level
 from blind_planner.cores.lockstep import StepJoiner
-from blind_planner.cores.realtime import LatencyStats, PeriodAssembler
+from blind_planner.cores.realtime import PeriodAssembler
 from blind_planner.models.affine import AffineModel
 from blind_planner.nodes.common import LATCHED_QOS, RECORD_QOS, STEP_QOS, run_node
-from blind_planner.nodes.lockstep import COUNTERS_PERIOD_S, StepNode
+from blind_planner.nodes.lockstep import StepNode
 from blind_planner.topics import (
     ABSTRACTION,
     CLOCK,
@@ -64,8 +64,6 @@ class Controller(StepNode, Node):
         self.state_pub = self.create_publisher(String, CONTROLLER_STATE, RECORD_QOS)
         self.create_subscription(String, ABSTRACTION, self.on_abstraction, LATCHED_QOS)
         self.create_subscription(String, POLICY, self._on_policy, LATCHED_QOS)
-        self.latency = LatencyStats()
-        self._latency_reported: dict | None = None
         self.periods: PeriodAssembler | None = None
         self._last_cmd: tuple[int, TwistStamped] | None = None
         if self.lockstep:
@@ -84,7 +82,6 @@ class Controller(StepNode, Node):
             self.create_subscription(String, IDENTIFICATION_TICK, self._on_ident_tick_rt, STEP_QOS)
             self.get_logger().info(f"real time x{self.real_time_factor:g}: each period waits at most "
                                    f"{wait_s * 1e3:.1f} ms for its ticks")
-        self.create_timer(COUNTERS_PERIOD_S, self._report_latency, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     # -- lockstep -------------------------------------------------------------------------------
     def _on_ident_tick(self, msg: String) -> None:
@@ -194,14 +191,11 @@ class Controller(StepNode, Node):
             self.publish_status(status_level(e), stamp_ns=stamp, mode=out.mode.value, **e)
         return cmd
 
-    def _report_latency(self) -> None:
-        """``event: latency`` status (per-period latency and counters), when it changed."""
-        data = self.periods.counters() if self.periods is not None else {**self.latency.summary(), "skipped": 0,
-                                                                           "forced": 0}
-        if data == self._latency_reported or not data["periods"]:
-            return
-        self._latency_reported = data
-        self.publish_status("ok", event="latency", real_time=not self.lockstep, **data)
+    def latency_payload(self) -> dict:
+        """Per-period latency with the real-time period counters (skipped, forced)."""
+        counters = self.periods.counters() if self.periods is not None else {**self.latency.summary(),
+                                                                              "skipped": 0, "forced": 0}
+        return {**counters, "real_time": not self.lockstep}
 
 
 def main(args=None) -> int:

@@ -19,6 +19,7 @@ abstraction.
 from __future__ import annotations
 
 import threading
+import time
 
 from geometry_msgs.msg import PoseStamped, TwistStamped
 from rclpy.node import Node
@@ -98,6 +99,7 @@ class Identification(StepNode, Node):
             if worker is not None:
                 worker.raise_failure()   # a build that crashed ends the node, as a callback would
         for step in self.joiner.ready():
+            t0 = time.monotonic()
             stamp, observed = step.stamp, step.observed
             pose = step.pose
             if pose is not None and not self.scenario.workspace.contains(pose):
@@ -120,6 +122,7 @@ class Identification(StepNode, Node):
                 if e.get("event") in STATUS_EVENTS:
                     self.publish_status("ok", stamp_ns=stamp, **e)
             self.joiner.finish(step, [tick])
+            self.latency.add(time.monotonic() - t0)
 
     def _build_quick(self, stamp: int) -> None:
         """Real time, quick worker: the observed tiles now, the blind ones from the newest full build."""

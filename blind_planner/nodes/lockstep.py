@@ -11,6 +11,7 @@ import collections
 import time
 
 from blind_planner.cores.lockstep import StepJoiner
+from blind_planner.cores.realtime import LatencyStats
 
 #: The first LOG_FIRST rejections per topic are logged in full, later ones at most once per
 #: LOG_THROTTLE_S per topic (with the running count), so a flood cannot flood the log.
@@ -52,6 +53,24 @@ class StepNode:
         self._counters_reported: tuple = ((), 0)
         self._counters_wall = -float("inf")
         self.create_timer(COUNTERS_PERIOD_S, self._report_counters)
+        #: wall seconds per processed step (the controller: per control period), reported once a second
+        self.latency = LatencyStats()
+        self._latency_reported: dict | None = None
+        from rclpy.clock import Clock, ClockType
+
+        self.create_timer(COUNTERS_PERIOD_S, self._report_latency, clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    def latency_payload(self) -> dict:
+        """The ``event: latency`` status fields (per-step latency summary; the controller adds counters)."""
+        return {**self.latency.summary(), "real_time": not self.lockstep}
+
+    def _report_latency(self) -> None:
+        """``event: latency`` status when it changed (metrics.json ``step_latency``)."""
+        data = self.latency_payload()
+        if data == self._latency_reported or not data["periods"]:
+            return
+        self._latency_reported = data
+        self.publish_status("ok", event="latency", **data)
 
     def reject(self, topic: str, what: str, exc: Exception) -> None:
         """Count and log (throttled per topic) a message dropped as invalid."""

@@ -23,6 +23,7 @@ next period.
 from __future__ import annotations
 
 import threading
+import time
 
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
@@ -115,6 +116,7 @@ class SspPlanner(StepNode, Node):
         if self.worker is not None:
             self.worker.raise_failure()   # a replan that crashed ends the node, as a callback would
         for step in self.joiner.ready():
+            t0 = time.monotonic()
             stamp = step.stamp
             job = (stamp, step.pose, step.versions["abstraction"], step.documents["abstraction"])
             if self.worker is None:
@@ -125,6 +127,7 @@ class SspPlanner(StepNode, Node):
             ptick = encode_planner_tick(NODE_NAME, stamp, version)
             self.tick_pub.publish(ptick)
             self.joiner.finish(step, [ptick])
+            self.latency.add(time.monotonic() - t0)
 
     def _plan(self, job: tuple) -> None:
         """Step the core (replanning when it must) and publish a new policy with its route and markers.

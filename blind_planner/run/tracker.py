@@ -103,6 +103,8 @@ class RunTracker:
         self.deadline_misses: int | None = None if float(scenario["sim.real_time_factor"]) > 0 else 0
         #: the controller's per-period latency summary (its newest ``event: latency`` status)
         self.controller_latency: dict | None = None
+        #: every step node's per-step latency summary (identification, ssp_planner, controller)
+        self.step_latency: dict[str, dict] = {}
         self._last_status_payload: dict[str, dict] = {}
         self._pose_stamps = 0
         # The scenario's goal changes are known before the run, to the cores and to the record alike
@@ -313,8 +315,10 @@ class RunTracker:
         misses = data.get("deadline_misses")
         if node == "quadrotor_sim" and isinstance(misses, int) and not isinstance(misses, bool):
             self.deadline_misses = max(self.deadline_misses or 0, misses)
-        if node == "controller" and event == "latency":
-            self.controller_latency = {k: data.get(k) for k in LATENCY_FIELDS}
+        if event == "latency":
+            self.step_latency[node] = {k: data.get(k) for k in LATENCY_FIELDS if k in data}
+            if node == "controller":
+                self.controller_latency = {k: data.get(k) for k in LATENCY_FIELDS}
 
     def note_rejected(self, topic: str, reason: str) -> None:
         """Count a message the run monitor failed to decode; the first 20 are logged as events."""
@@ -380,6 +384,7 @@ class RunTracker:
             "real_time": float(self.scenario["sim.real_time_factor"]) > 0,
             "deadline_misses": self.deadline_misses,
             "controller_latency": self.controller_latency,
+            "step_latency": self.step_latency,
             "final_error_m": None if last is None else float(np.linalg.norm(last[1] - self.target_at(last[0]))),
             "final_position": None if last is None else last[1].tolist(),
             "sim_time_s": None if last is None else last[0] / 1e9,

@@ -406,6 +406,7 @@ def _ros_runs(args) -> list[dict]:
             "result": metrics["result"], "steps": int(metrics["steps"]), "wall_time_s": float(metrics["wall_time_s"]),
             "total_wall_s": float(metrics.get("total_wall_s") or ros.wall_s),
             "controller_latency": metrics.get("controller_latency") or {},
+            "step_latency": metrics.get("step_latency") or {},
             "peak_rss_sum_kib": ros.peak_rss_sum_kib, "hwm_sum_kib": ros.hwm_sum_kib,
             "hwm_kib": {names.get(p.pid, p.name): p.hwm_kib for p in ros.processes.values()},
             "floor_round_trip_s": fl["round_trip_s"], "floor_peak_rss_sum_kib": floor.peak_rss_sum_kib,
@@ -466,10 +467,22 @@ def bench_ros_step_latency(args) -> dict:
         p50, p99 = (np.median([x[k] for x in lat]) for k in ("p50_ms", "p99_ms"))
         notes.append("controller's own per-step time (metrics.json controller_latency), median over runs: "
                      f"p50 {p50:.1f} ms, p99 {p99:.1f} ms")
+    rows = [{"case": "per step", "unit": "ms", "ours": o, "baseline": b, "ratio": o["median"] / b["median"],
+             "ratio_kind": "ours / floor"}]
+    # per node: its median per-step time (metrics.json step_latency p50, s) against one hop of the floor
+    hop = stats([t / 5.0 for r in runs for t in r["floor_round_trip_s"]])
+    for node in ("identification", "ssp_planner", "controller"):
+        p50 = [r["step_latency"][node]["p50_ms"] * 1e-3 for r in runs
+               if (r.get("step_latency") or {}).get(node, {}).get("p50_ms") is not None]
+        if p50:
+            ours = stats(p50)
+            rows.append({"case": f"{node}, median per-step time vs one hop", "unit": "ms", "ours": ours,
+                         "baseline": hop, "ratio": ours["median"] / hop["median"], "ratio_kind": "ours / floor"})
+    notes.append("per node: the median of each run's p50 per-step time of the node (its compute and publishing, "
+                 "metrics.json step_latency) against one hop of the floor (its round trip / 5)")
     return {"title": "Wall time per lockstep step (ROS, config/ci_small.yaml) vs the messaging floor",
             "unit": "s per step",
-            "rows": [{"case": "per step", "unit": "ms", "ours": o, "baseline": b, "ratio": o["median"] / b["median"],
-                      "ratio_kind": "ours / floor"}],
+            "rows": rows,
             "verdict": {"equal": all(r["result"] == "succeeded" for r in runs), "label": "Runs succeeded",
                         "runs": len(runs)},
             "notes": notes}
