@@ -145,14 +145,23 @@ class Identification(StepNode, Node):
             self.quick_worker.submit(stamp)
 
     def _publish_build(self, stamp: int, snapshot, abstraction, kind: str) -> None:
-        with self.core_lock:
-            current = self.core.abstraction
-            if current is not None and abstraction.version <= current.version:
-                return
-            self.abstraction_pub.publish(encode_json("blind_planner/abstraction", abstraction.to_dict()))
-            self.core.install(abstraction)
-        self.publish_status("ok", stamp_ns=stamp, build=kind, **snapshot.stats.details,
-                            **abstraction_event(abstraction, snapshot.stats))
+        """From a worker: publish a finished build and make it current, on the executor's thread (so a
+        tick never names a version before its document is out, and rclpy is used from one thread)."""
+        encoded = encode_json("blind_planner/abstraction", abstraction.to_dict())
+        event = {"build": kind, **snapshot.stats.details, **abstraction_event(abstraction, snapshot.stats)}
+
+        def publish() -> None:
+            with self.core_lock:
+                current = self.core.abstraction
+                if current is not None and abstraction.version <= current.version:
+                    if kind == "full":   # overtaken meanwhile: the next quick build carries its blind tiles
+                        self.quick_worker.submit(stamp)
+                    return
+                self.abstraction_pub.publish(encoded)
+                self.core.install(abstraction)
+            self.publish_status("ok", stamp_ns=stamp, **event)
+
+        self.post(publish)
 
     def destroy_node(self) -> None:
         if self.build_process is not None:

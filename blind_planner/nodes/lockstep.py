@@ -8,6 +8,7 @@ the node's joiner and publishes.
 from __future__ import annotations
 
 import collections
+import queue
 import time
 
 from blind_planner.cores.lockstep import StepJoiner
@@ -59,6 +60,23 @@ class StepNode:
         from rclpy.clock import Clock, ClockType
 
         self.create_timer(COUNTERS_PERIOD_S, self._report_latency, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        #: work handed from worker threads to the executor's thread (publishing, docs/ARCHITECTURE.md §3
+        #: "Real time"): rclpy entities are used from one thread only; a guard condition wakes the executor
+        self._outbox: queue.SimpleQueue = queue.SimpleQueue()
+        self._outbox_guard = self.create_guard_condition(self._drain_outbox)
+
+    def post(self, fn) -> None:
+        """Run ``fn()`` on the executor's thread (thread-safe; from a worker)."""
+        self._outbox.put(fn)
+        self._outbox_guard.trigger()
+
+    def _drain_outbox(self) -> None:
+        while True:
+            try:
+                fn = self._outbox.get_nowait()
+            except queue.Empty:
+                return
+            fn()
 
     def latency_payload(self) -> dict:
         """The ``event: latency`` status fields (per-step latency summary; the controller adds counters)."""

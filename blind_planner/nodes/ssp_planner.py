@@ -139,12 +139,20 @@ class SspPlanner(StepNode, Node):
             new_abstraction = av != self.last_used_abstraction
             self.last_used_abstraction = av
             out = self.core.step(stamp, pose, abstraction, new_abstraction)
-        if out.policy is not None:
-            self.policy_pub.publish(encode_json("blind_planner/policy", out.policy.to_dict()))
-            self.plan_pub.publish(route_to_path(self.core.route_points(abstraction, out.policy), stamp))
-            self.marker_pub.publish(abstraction_markers(abstraction, out.policy, stamp))
-        for e in out.events:
-            self.publish_status(status_level(e), stamp_ns=stamp, **e)
+            route = None if out.policy is None else self.core.route_points(abstraction, out.policy)
+
+        def publish() -> None:
+            if out.policy is not None:
+                self.policy_pub.publish(encode_json("blind_planner/policy", out.policy.to_dict()))
+                self.plan_pub.publish(route_to_path(route, stamp))
+                self.marker_pub.publish(abstraction_markers(abstraction, out.policy, stamp))
+            for e in out.events:
+                self.publish_status(status_level(e), stamp_ns=stamp, **e)
+
+        if self.worker is None:
+            publish()
+        else:
+            self.post(publish)   # publishing stays on the executor's thread
 
     def destroy_node(self) -> None:
         if self.worker is not None:
