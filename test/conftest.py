@@ -43,15 +43,12 @@ def oracle_world():
     ``(scenario, abstraction, policy from the start)``, for controller tests without a closed loop."""
     from blind_planner.abstraction.builder import AbstractionBuilder
     from blind_planner.cores.planner import PlannerCore
-    from blind_planner.models.true_dynamics import true_affine_linearisation
     from blind_planner.scenario.config import Scenario
+    from blind_planner.tools.oracle import identify_with_true_models
 
     s = Scenario.load("config/ci_small.yaml", ["risk.n_samples=500"])
     b = AbstractionBuilder(s)
-    dyn = s.dynamics()
-    for tid in b.partition.tile_ids():
-        if not b.partition.is_blind(tid):
-            b.add_identified(tid, true_affine_linearisation(dyn, b.partition.box(tid).center))
+    identify_with_true_models(b, s.dynamics())
     a = b.build(0)
     policy = PlannerCore(s).step(0, s.start, a, True).policy
     return s, a, policy

@@ -7,6 +7,27 @@ from __future__ import annotations
 import numpy as np
 from scipy.integrate import solve_ivp
 
+from blind_planner.blind.nominal_model import select_nominal_model
+from blind_planner.blind.schedule import Leg, build_schedule
+from blind_planner.geometry.boxes import Box
+from blind_planner.models.affine import predicted_model_set
+from blind_planner.models.true_dynamics import ControlAffineDynamics, true_affine_linearisation
+
+#: The input box of the case-study checks.
+U2 = Box([-5.0, -5.0], [5.0, 5.0])
+
+
+def case_study_plus_x1_case():
+    """Case-study blind tile [-2,-1]x[2,3] (Theta from the truth at (-2.5, 2.5)), action +x1 against the
+    drift: ``(box, theta, nominal solution, entry state, schedule)``."""
+    dyn = ControlAffineDynamics.case_study()
+    box = Box([-2.0, 2.0], [-1.0, 3.0])
+    theta = predicted_model_set(true_affine_linearisation(dyn, [-2.5, 2.5]), box.center, 0.045, 0.03)
+    sol = select_nominal_model(box, 1, theta, U2)
+    entry = box.facet_center(0) + np.array([1e-9, 0.0])
+    schedule = build_schedule(entry, [Leg(box, 1, sol.model, sol.vertex_inputs)], 0.05, 30.0)
+    return box, theta, sol, entry, schedule
+
 
 def first_exit_by_solve_ivp(box, schedule, velocity, entry, time_cap: float, t_start: float | None = None
                             ) -> tuple[int, float]:

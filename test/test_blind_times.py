@@ -5,7 +5,7 @@ import json
 
 import numpy as np
 import pytest
-from reference_rollouts import first_exit_by_solve_ivp
+from reference_rollouts import case_study_plus_x1_case, first_exit_by_solve_ivp
 
 from blind_planner.abstraction.builder import AbstractionBuilder
 from blind_planner.abstraction.document import Abstraction, decode_document
@@ -15,14 +15,11 @@ from blind_planner.blind.exit_probability import (
     rollout_exit_probabilities,
     sample_model_set,
 )
-from blind_planner.blind.nominal_model import select_nominal_model
 from blind_planner.blind.schedule import MAX_SCHEDULE_TIME_S, Leg, build_schedule
 from blind_planner.geometry.boxes import Box
-from blind_planner.models.affine import AffineModel, predicted_model_set
-from blind_planner.models.true_dynamics import ControlAffineDynamics, true_affine_linearisation
+from blind_planner.models.affine import AffineModel
+from blind_planner.models.true_dynamics import true_affine_linearisation
 from blind_planner.scenario.config import Scenario, ScenarioError
-
-U2 = Box([-5.0, -5.0], [5.0, 5.0])
 
 
 def _first_exit(box: Box, schedule, velocity, entry, time_cap: float) -> tuple[int, float]:
@@ -34,12 +31,7 @@ def _first_exit(box: Box, schedule, velocity, entry, time_cap: float) -> tuple[i
 def test_rollout_exit_times_match_brute_force():
     """Each sampled model's first-exit time, integrated by solve_ivp, gives the same sorted times, mean and
     upper quantile as the rollout (case-study Theta of a +x1 exit against the drift)."""
-    dyn = ControlAffineDynamics.case_study()
-    box = Box([-2.0, 2.0], [-1.0, 3.0])
-    theta = predicted_model_set(true_affine_linearisation(dyn, [-2.5, 2.5]), box.center, 0.045, 0.03)
-    sol = select_nominal_model(box, 1, theta, U2)
-    entry = box.facet_center(0) + np.array([1e-9, 0.0])
-    schedule = build_schedule(entry, [Leg(box, 1, sol.model, sol.vertex_inputs)], 0.05, 30.0)
+    box, theta, sol, entry, schedule = case_study_plus_x1_case()
     cap = 3 * (schedule.end_time - schedule.t0)
     r = rollout_exit_probabilities(box, schedule, theta, entry, n_samples=16, seed=4, time_cap=cap)
     A, B, c = sample_model_set(theta, 16, np.random.default_rng(4))   # the rollout's own draws

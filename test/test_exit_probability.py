@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 import pytest
-from reference_rollouts import first_exit_by_solve_ivp
+from reference_rollouts import U2, case_study_plus_x1_case, first_exit_by_solve_ivp
 from scipy.integrate import quad
 
 from blind_planner.blind.exit_probability import (
@@ -18,13 +18,9 @@ from blind_planner.blind.exit_probability import (
     tile_rollout_probabilities,
     wilson_halfwidth,
 )
-from blind_planner.blind.nominal_model import select_nominal_model
 from blind_planner.blind.schedule import Leg, build_schedule
 from blind_planner.geometry.boxes import Box
-from blind_planner.models.affine import AffineModel, ModelSet, predicted_model_set
-from blind_planner.models.true_dynamics import ControlAffineDynamics, true_affine_linearisation
-
-U2 = Box([-5.0, -5.0], [5.0, 5.0])
+from blind_planner.models.affine import AffineModel, ModelSet
 
 
 def _within(est, exact, n, sigmas=5.0):
@@ -138,13 +134,7 @@ def test_ci_shrinks_like_one_over_sqrt_n():
 @pytest.fixture(scope="module")
 def case():
     """Case-study blind tile [-2,-1]x[2,3] (Theta from the truth at (-2.5, 2.5)), action +x1."""
-    dyn = ControlAffineDynamics.case_study()
-    box = Box([-2.0, 2.0], [-1.0, 3.0])
-    theta = predicted_model_set(true_affine_linearisation(dyn, [-2.5, 2.5]), box.center, 0.045, 0.03)
-    sol = select_nominal_model(box, 1, theta, U2)
-    entry = box.facet_center(0) + np.array([1e-9, 0.0])
-    schedule = build_schedule(entry, [Leg(box, 1, sol.model, sol.vertex_inputs)], 0.05, 30.0)
-    return box, theta, sol, entry, schedule
+    return case_study_plus_x1_case()
 
 
 def _brute_force_first_exit(box, schedule, model, entry, time_cap, t_start=None):

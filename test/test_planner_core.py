@@ -6,17 +6,15 @@ import pytest
 from blind_planner.abstraction.builder import AbstractionBuilder
 from blind_planner.abstraction.document import Abstraction
 from blind_planner.cores.planner import PlannerCore
-from blind_planner.models.true_dynamics import true_affine_linearisation
 from blind_planner.scenario.config import Scenario
+from blind_planner.tools.oracle import identify_with_true_models
 
 
 @pytest.fixture(scope="module")
 def setup():
     s = Scenario.load("config/ci_small.yaml", ["blind_regions=[]"])
     b = AbstractionBuilder(s)
-    dyn = s.dynamics()
-    for tid in b.partition.tile_ids():   # an oracle identification of every tile (test only)
-        b.add_identified(tid, true_affine_linearisation(dyn, b.partition.box(tid).center))
+    identify_with_true_models(b, s.dynamics(), b.partition.tile_ids())   # every tile (test only)
     return s, b.build(0)
 
 

@@ -293,8 +293,7 @@ def rollout_first_exit(
         t_next = min(schedule.t0 + (k + 1) * dt, t_end)  # the input is constant until the next period
         u = input_at(t)
         span = t_next - t
-        nsub = max(1, int(np.ceil(span / h_nom - 1e-9)))
-        h = span / nsub
+        nsub, h = _substeps(span, h_nom)
         for _ in range(nsub):
             if not idx.size:
                 break
@@ -433,8 +432,7 @@ def rollout_first_exit_entries(
             t_next = spans.pop()
             u_blocks = [(sl, u_of[e]) for e, sl in blk]
             span = t_next - t
-            nsub = max(1, int(np.ceil(span / h_nom - 1e-9)))
-            h = span / nsub
+            nsub, h = _substeps(span, h_nom)
             for _ in range(nsub):
                 key = round(h, 12)
                 if key not in steps:
@@ -461,6 +459,12 @@ def rollout_first_exit_entries(
         t = grid_next   # rollout_first_exit sets t = min(grid, t_end): an entry ended here leaves next pass
     return [(labels[starts[e]:starts[e + 1]], times[starts[e]:starts[e + 1]], points[starts[e]:starts[e + 1]])
             for e in range(E)]
+
+
+def _substeps(span: float, h_nom: float) -> tuple[int, float]:
+    """``(count, size)`` of the equal substeps, none longer than ``h_nom`` (to 1e-9), over one period's ``span``."""
+    nsub = max(1, int(np.ceil(span / h_nom - 1e-9)))
+    return nsub, span / nsub
 
 
 def _step_maps(A: np.ndarray, B: np.ndarray, b0: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -500,8 +504,7 @@ def _advance_period(idx, x, g_prev, group, t, t_next, h_nom, exact_step, u_of, n
                     labels, times, points):
     """One control period ``[t, t_next)`` for the samples ``idx`` (sorted), entry by entry."""
     span = t_next - t
-    nsub = max(1, int(np.ceil(span / h_nom - 1e-9)))
-    h = span / nsub
+    nsub, h = _substeps(span, h_nom)
     for _ in range(nsub):
         if not idx.size:
             break

@@ -719,6 +719,16 @@ def _ball(cp, P, k: int, x, r):
     return [cp.norm(x, 2) + r * P[f"eps{k}"] <= P[f"eps{k}"], r <= 1]
 
 
+def _ball_variables(cp, P, p: _Problem, k: int, size: int, V: dict, cons: list):
+    """Block ``k``'s offset ``x`` (``size``) and radius ``r`` in Theta's ball, kept in ``V[k]``; appends
+    the ball's constraints to ``cons`` and returns ``(x, r, log-volume term)`` (the objective's part)."""
+    x = cp.Variable(size)
+    r = cp.Variable(nonneg=True)
+    V[k] = (x, r)
+    cons += _ball(cp, P, k, x, r)
+    return x, r, p.dims[k] * cp.log(r)
+
+
 def _compile_step_c(cp, p: _Problem) -> dict:
     """Step C (inputs fixed) as in :meth:`_AlternatingSolver._build_step_c`, facet data as Parameters."""
     n, m, R, act = p.n, p.m, p.J.size, p.active
@@ -733,12 +743,9 @@ def _compile_step_c(cp, p: _Problem) -> dict:
         if not act[k]:
             rho.append(None)
             continue
-        x = cp.Variable(size)
-        r = cp.Variable(nonneg=True)
-        V[k] = (x, r)
+        x, r, log_volume = _ball_variables(cp, P, p, k, size, V, cons)
         lhs = lhs + coef @ x
-        cons += _ball(cp, P, k, x, r)
-        obj = obj + p.dims[k] * cp.log(r)
+        obj = obj + log_volume
         rho.append(r)
     rad = 0
     if act[0]:
@@ -768,12 +775,9 @@ def _compile_step_u(cp, p: _Problem) -> dict:
     for k, (size, coef) in ((0, (n * n, P["KA"])), (2, (n, p.H))):
         if not act[k]:
             continue
-        x = cp.Variable(size)
-        r = cp.Variable(nonneg=True)
-        V[k] = (x, r)
+        x, r, log_volume = _ball_variables(cp, P, p, k, size, V, cons)
         lhs = lhs + coef @ x
-        cons += _ball(cp, P, k, x, r)
-        obj = obj + p.dims[k] * cp.log(r)
+        obj = obj + log_volume
         rad = rad + cp.multiply(P["wA"] if k == 0 else P["ec"], r)
     cons.append(lhs + cp.multiply(p.hn, rad) <= -P["margin"])
     return {"params": P, "vars": V, "problem": cp.Problem(cp.Maximize(obj), cons)}
@@ -806,11 +810,8 @@ def _compile_step_joint(cp, p: _Problem) -> dict:
     for k, (size, coef) in enumerate(((n * n, P["KA"]), (n * m, P["KB"]), (n, p.H))):
         if not act[k]:
             continue
-        x = cp.Variable(size)
-        r = cp.Variable(nonneg=True)
-        V[k] = (x, r)
-        cons += _ball(cp, P, k, x, r)
-        obj = obj + p.dims[k] * cp.log(r)
+        x, r, log_volume = _ball_variables(cp, P, p, k, size, V, cons)
+        obj = obj + log_volume
         lhs = lhs + coef @ x
         if k == 0:
             rad = rad + cp.multiply(P["wA"], r)

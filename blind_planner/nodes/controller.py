@@ -93,14 +93,8 @@ class Controller(StepNode, Node):
         self.feed_tick("planner", self.decode_tick(msg, PLANNER_TICK, ("policy_version",)), self.cmd_pub)
 
     def _on_policy(self, msg: String) -> None:
-        if self.decode_versioned(msg, "blind_planner/policy", POLICY, Policy, "policy") and self.lockstep:
-            self._advance()
-
-    def on_abstraction(self, msg: String) -> None:
-        from blind_planner.abstraction.document import Abstraction
-
-        if self.decode_versioned(msg, "blind_planner/abstraction", ABSTRACTION, Abstraction, "abstraction") \
-                and self.lockstep:
+        # (real time: no ticks reach the joiner, so _advance finds no step; the document is kept)
+        if self.decode_versioned(msg, "blind_planner/policy", POLICY, Policy, "policy"):
             self._advance()
 
     def _advance(self) -> None:

@@ -133,16 +133,13 @@ class Identification(StepNode, Node):
 
     def _build_full(self, stamp: int) -> None:
         """Real time, full worker: every tile solved. When quick builds overtook it meanwhile, the next
-        quick build carries its blind solutions instead (it is not published as an older version)."""
+        quick build carries its blind solutions instead (it is not published as an older version:
+        :meth:`_publish_build`)."""
         with self.core_lock:
             snapshot = self.core.builder.snapshot()
         abstraction, snapshot.stats = self.build_process.build(snapshot, stamp)
         self.last_full = abstraction
-        current = self.core.abstraction
-        if current is None or abstraction.version > current.version:
-            self._publish_build(stamp, snapshot, abstraction, "full")
-        else:
-            self.quick_worker.submit(stamp)
+        self._publish_build(stamp, snapshot, abstraction, "full")
 
     def _publish_build(self, stamp: int, snapshot, abstraction, kind: str) -> None:
         """From a worker: publish a finished build and make it current, on the executor's thread (so a

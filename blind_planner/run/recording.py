@@ -11,13 +11,14 @@ import bisect
 import csv
 import json
 import math
-import os
 import struct
 import time
 from collections.abc import Iterable
 from io import BytesIO
 from pathlib import Path
 from typing import Any
+
+from blind_planner.files import write_text_atomic
 
 #: Rows wait for their inputs until the true pose this many steps later has arrived, then go out
 #: with empty fields (in lockstep an input that late never comes).
@@ -40,11 +41,7 @@ def fmt_float(v: float) -> str:
 
 def write_json_atomic(path: str | Path, data: Any) -> Path:
     """Write ``data`` as indented JSON via a temporary file and a rename (never a half file)."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True, allow_nan=False) + "\n")
-    os.replace(tmp, path)
-    return path
+    return write_text_atomic(path, json.dumps(data, indent=2, sort_keys=True, allow_nan=False) + "\n")
 
 
 def _json_safe(value: Any) -> Any:
@@ -136,9 +133,7 @@ class EventLog:
         self._fh.close()
         self._fh = None
         if self.sort_on_close:
-            tmp = self.path.with_name(self.path.name + ".tmp")
-            tmp.write_text("".join(self._closed_order()), encoding="utf-8")
-            os.replace(tmp, self.path)
+            write_text_atomic(self.path, "".join(self._closed_order()))
 
 
 class TrajectoryWriter:

@@ -25,6 +25,8 @@ import sys
 from collections.abc import Iterator
 from pathlib import Path
 
+from blind_planner.files import write_text_atomic
+
 #: Domain ids usable with the default port mapping on Linux (0..101 minus a few reserved).
 _DOMAIN_RANGE = range(1, 100)
 #: Transports of :func:`isolated_env`: ``udp_localhost`` (the profile below; Fast-DDS only) or
@@ -98,9 +100,7 @@ def write_udp_profile(directory: str | Path) -> Path:
     """Write :data:`UDP_LOCALHOST_PROFILE` into ``directory`` (unchanged files are left alone)."""
     path = Path(directory) / PROFILE_FILE_NAME
     if not path.exists() or path.read_text() != UDP_LOCALHOST_PROFILE:
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(UDP_LOCALHOST_PROFILE)
-        os.replace(tmp, path)
+        write_text_atomic(path, UDP_LOCALHOST_PROFILE)
     return path
 
 

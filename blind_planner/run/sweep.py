@@ -54,6 +54,7 @@ from pathlib import Path
 from typing import Any
 
 from blind_planner.errors import ConfigError
+from blind_planner.files import write_text_atomic
 from blind_planner.run.recording import write_json_atomic
 from blind_planner.run.results import RunResult
 from blind_planner.scenario.config import Scenario, parse_override
@@ -481,11 +482,7 @@ def csv_text(rows: Sequence[dict], columns: Sequence[str]) -> str:
 
 
 def write_csv(plan: SweepPlan, rows: Sequence[dict]) -> Path:
-    path = plan.out / SWEEP_CSV
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(csv_text(rows, plan.columns()))
-    os.replace(tmp, path)
-    return path
+    return write_text_atomic(plan.out / SWEEP_CSV, csv_text(rows, plan.columns()))
 
 
 def _json_ready(value: Any) -> Any:

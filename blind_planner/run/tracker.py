@@ -100,7 +100,8 @@ class RunTracker:
         #: the first policy's {stamp_ns, version, expected_time_s, success_probability}: metrics predicted_*
         self.first_policy: dict | None = None
         #: real time: steps whose applied command was not stamped for them (None: lockstep, not counted)
-        self.deadline_misses: int | None = None if float(scenario["sim.real_time_factor"]) > 0 else 0
+        self.real_time = float(scenario["sim.real_time_factor"]) > 0
+        self.deadline_misses: int | None = None if self.real_time else 0
         #: the controller's per-period latency summary (its newest ``event: latency`` status)
         self.controller_latency: dict | None = None
         #: every step node's per-step latency summary (identification, ssp_planner, controller)
@@ -342,7 +343,7 @@ class RunTracker:
         """Snapshot for the progress line."""
         return {"sim_time_s": None if self.sim_now is None else self.sim_now / 1e9, "tile": self._tile,
                 "mode": self._mode, "blind": self._last_observed is False,
-                "deadline_misses": self.deadline_misses if float(self.scenario["sim.real_time_factor"]) > 0 else None}
+                "deadline_misses": self.deadline_misses if self.real_time else None}
 
     def metrics(self, **extra: Any) -> dict:
         """metrics.json content (``extra`` adds orchestrator facts: wall time, exit codes...)."""
@@ -381,7 +382,7 @@ class RunTracker:
             "rejected_messages": sum(n for counts in self.rejections.values() for n in counts.values()),
             "rejections": self.rejections,
             "pose_conflicts": sum(self.pose_conflicts.values()),
-            "real_time": float(self.scenario["sim.real_time_factor"]) > 0,
+            "real_time": self.real_time,
             "deadline_misses": self.deadline_misses,
             "controller_latency": self.controller_latency,
             "step_latency": self.step_latency,

@@ -25,8 +25,8 @@ from blind_planner.abstraction.builder import AbstractionBuilder
 from blind_planner.blind.exit_probability import default_entry_states
 from blind_planner.blind.schedule import MAX_SCHEDULE_TIME_S, Leg, build_schedule
 from blind_planner.models.ode import rk4
-from blind_planner.models.true_dynamics import true_affine_linearisation
 from blind_planner.scenario.config import Scenario
+from blind_planner.tools.oracle import identify_with_true_models
 
 CASE_STUDY = Path(__file__).resolve().parents[2] / "config" / "case_study.yaml"
 FACETS = ("-x1", "+x1", "-x2", "+x2")
@@ -57,10 +57,7 @@ def true_exit_time(scenario: Scenario, box, schedule, entry) -> tuple[int, float
 def run(scenario: Scenario) -> list[dict]:
     """One row per blind action of the oracle abstraction (see the module docstring)."""
     b = AbstractionBuilder(scenario)
-    dyn = scenario.dynamics()
-    for tid in b.partition.tile_ids():
-        if not b.partition.is_blind(tid):
-            b.add_identified(tid, true_affine_linearisation(dyn, b.partition.box(tid).center))
+    identify_with_true_models(b, scenario.dynamics())
     a = b.build(0)
     robust = scenario["risk.schedule"] == "robust"
     rows = []

@@ -40,7 +40,7 @@ from blind_planner.abstraction.builder import AbstractionBuilder
 from blind_planner.errors import ConfigError, ShapeError
 from blind_planner.geometry.boxes import Box, barycentric_weights, kuhn_permutations
 from blind_planner.geometry.partition import Partition
-from blind_planner.models.true_dynamics import ControlAffineDynamics
+from blind_planner.models.true_dynamics import ControlAffineDynamics, true_affine_linearisation
 from blind_planner.reach.edge_weights import certified_time_bound
 from blind_planner.reach.facet import facet_reachability, input_norm_max, tile_remainder
 from blind_planner.scenario.config import Scenario
@@ -57,6 +57,18 @@ DEFAULT_BANDS = 1000
 #: node reachable (a finite, continuous potential); regions that need it add nothing to the bound
 #: since their velocity along the potential's gradient is at most this.
 SPEED_FLOOR = 1e-3
+
+
+def identify_with_true_models(builder: AbstractionBuilder, dynamics: ControlAffineDynamics,
+                              tiles=None) -> list[int]:
+    """Oracle identification, for evaluation and tests only: each of ``tiles`` (default every observed
+    tile of the builder's partition) gets the true linearisation at its centre, as a perfect
+    identification would; returns the tiles."""
+    p = builder.partition
+    chosen = [t for t in p.tile_ids() if not p.is_blind(t)] if tiles is None else list(tiles)
+    for t in chosen:
+        builder.add_identified(t, true_affine_linearisation(dynamics, p.box(t).center))
+    return chosen
 
 
 def facet_name(k: int) -> str:

@@ -192,7 +192,8 @@ def route_identified_builder(scenario, max_identified: int = 8, samples: int = 4
     start-target segment (the first ``max_identified`` from the start) carry the true linearisation at
     their centre, as after the robot's first identifications; the other observed tiles are predicted."""
     from blind_planner.abstraction.builder import AbstractionBuilder
-    from blind_planner.models.true_dynamics import ControlAffineDynamics, true_affine_linearisation
+    from blind_planner.models.true_dynamics import ControlAffineDynamics
+    from blind_planner.tools.oracle import identify_with_true_models
 
     b = AbstractionBuilder(scenario)
     p = b.partition
@@ -203,8 +204,7 @@ def route_identified_builder(scenario, max_identified: int = 8, samples: int = 4
         t = p.locate(start + a * (target - start))
         if t not in chosen and not p.is_blind(t):
             chosen.append(t)
-    for t in chosen[:max_identified]:
-        b.add_identified(t, true_affine_linearisation(dyn, p.box(t).center))
+    identify_with_true_models(b, dyn, chosen[:max_identified])
     return b
 
 

@@ -38,6 +38,7 @@ from blind_planner.abstraction.document import FAILURE
 from blind_planner.cores.planner import PlannerCore
 from blind_planner.models.true_dynamics import true_affine_linearisation
 from blind_planner.scenario.config import Scenario
+from blind_planner.tools.oracle import identify_with_true_models
 
 BASE = Path(__file__).resolve().parents[2] / "config" / "case_study.yaml"
 LAMBDAS = (1.0, 300.0)
@@ -94,9 +95,7 @@ def _identify(builder: AbstractionBuilder, scenario: Scenario, cand: Candidate, 
             raise ValueError(f"unknown identification mode {mode!r}")
         if d <= radius:
             chosen.append(t)
-    for t in chosen:
-        builder.add_identified(t, true_affine_linearisation(dyn, p.box(t).center))
-    return chosen
+    return identify_with_true_models(builder, dyn, chosen)
 
 
 def _without_blind(abstraction):

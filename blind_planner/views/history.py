@@ -25,6 +25,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from blind_planner.files import write_text_atomic
+
 VIEWS_FILE = "views.jsonl"
 ABSTRACTION, POLICY = "abstraction", "policy"
 _KIND_ORDER = {ABSTRACTION: 0, POLICY: 1}
@@ -97,9 +99,7 @@ class ViewsLog:
             return
         self._fh.close()
         self._fh = None
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        tmp.write_text("".join(_line(r) for r in self.records(end_stamp)), encoding="utf-8")
-        tmp.replace(self.path)
+        write_text_atomic(self.path, "".join(_line(r) for r in self.records(end_stamp)))
 
 
 @dataclass

@@ -16,6 +16,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from blind_planner.files import write_text_atomic
 from blind_planner.views.run_folder import compare_run_dirs, read_events_file, read_scenario
 
 REPORT_FILE = "report.md"
@@ -213,16 +214,9 @@ def run_markdown(run_dir: str | Path, figure: str | Path | None = None) -> str:
     return "\n".join(out) + "\n"
 
 
-def _write(path: Path, text: str) -> Path:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
-    return path
-
-
 def run_report(run_dir: str | Path, figure: str | Path | None = None) -> Path:
     """Write ``run_dir/report.md`` (:func:`run_markdown`); return its path."""
-    return _write(Path(run_dir) / REPORT_FILE, run_markdown(run_dir, figure))
+    return write_text_atomic(Path(run_dir) / REPORT_FILE, run_markdown(run_dir, figure))
 
 
 def try_run_report(run_dir: str | Path) -> Path | None:
@@ -302,7 +296,7 @@ def summary_report(folder: str | Path, run_dirs: Sequence[str | Path], title: st
     """Write ``folder/report.md`` summarising ``run_dirs`` (a compare or sweep folder); return its path."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    return _write(folder / REPORT_FILE, summary_markdown(folder, run_dirs, title))
+    return write_text_atomic(folder / REPORT_FILE, summary_markdown(folder, run_dirs, title))
 
 
 def compare_report(folder: str | Path) -> Path:
