@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import collections
 import sys
+import time
 from collections.abc import Callable
 
 import rclpy
@@ -91,6 +92,20 @@ def load_scenario_parameter(node: Node) -> Scenario:
     return Scenario.load(path)
 
 
+#: How long an exception in spin() waits for a racing signal's context shutdown (s, wall clock).
+SHUTDOWN_RACE_GRACE_S = 3.0
+
+
+def _shutting_down_within(grace_s: float) -> bool:
+    """Whether the default context is shut down now or within ``grace_s`` seconds."""
+    deadline = time.monotonic() + grace_s
+    while rclpy.ok():
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.02)
+    return True
+
+
 def run_node(factory: Callable[[], Node], args=None) -> int:
     """Create the node, spin until Ctrl-C / SIGTERM / external shutdown, always shut down cleanly.
 
@@ -110,10 +125,12 @@ def run_node(factory: Callable[[], Node], args=None) -> int:
         print(f"[{getattr(node, 'get_name', lambda: 'node')()}] error: {exc}", file=sys.stderr, flush=True)
         code = 2
     except Exception:
-        # A shutdown that races a callback (rclpy taking a message from a subscription the shutdown
-        # is tearing down raises RuntimeError from take_message) is still a clean stop; an
-        # exception while the context is up is a bug and ends the process with its traceback.
-        if rclpy.ok():
+        # A shutdown that races a callback is still a clean stop: SIGINT can interrupt the Python
+        # half of rclpy's take_message (which then raises RuntimeError "Unable to convert call
+        # argument") before rclpy's signal thread has shut the context down, so the shutdown is
+        # given SHUTDOWN_RACE_GRACE_S to arrive. An exception with the context still up after
+        # that is a bug and ends the process with its traceback.
+        if not _shutting_down_within(SHUTDOWN_RACE_GRACE_S):
             raise
     finally:
         if node is not None:
