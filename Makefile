@@ -1,5 +1,6 @@
 # blind_planner: two commands on a fresh machine.
-#   make demo   set up .venv, run the paper's case study (lambda 1 vs 300) and draw its Fig. 1
+#   make demo   set up .venv, run the paper's case study (lambda 1 vs 300) and draw its Fig. 1, then the
+#               paper-scale uphill route (config/uphill.yaml) the same way
 #   make test   set up .venv and run lint + the whole test suite (what CI runs)
 
 PYTHON ?= python3.11
@@ -8,6 +9,7 @@ PY     := $(VENV)/bin/python
 PIP    := $(PY) -m pip
 PKG_SOURCES := $(shell find blind_planner msg_adapters -name '*.py' 2>/dev/null) $(wildcard config/*.yaml models/*) setup.py setup.cfg package.xml
 DEMO_OUT ?= runs/case_study
+UPHILL_OUT ?= runs/uphill
 PYTEST_ARGS ?=
 
 .PHONY: venv demo test lint clean reliability bench
@@ -38,6 +40,8 @@ $(VENV)/.package-stamp: $(VENV)/.deps-stamp $(PKG_SOURCES)
 demo: venv
 	$(VENV)/bin/blind-planner compare --scenario config/case_study.yaml --lambdas 1 300 --out $(DEMO_OUT)
 	$(VENV)/bin/blind-planner plot $(DEMO_OUT) --out $(DEMO_OUT)/figure.png
+	$(VENV)/bin/blind-planner compare --scenario config/uphill.yaml --lambdas 1 300 --out $(UPHILL_OUT)
+	$(VENV)/bin/blind-planner plot $(UPHILL_OUT) --out $(UPHILL_OUT)/figure.png
 
 lint: venv
 	$(VENV)/bin/ruff check .

@@ -2,7 +2,9 @@
 
 Runs `blind-planner compare --in-process` (the nodes' per-step logic without ROS; test_end_to_end
 shows it reproduces the ROS run bit for bit) and asserts the paper's qualitative result:
-lambda = 1 crosses the blind region, lambda = 300 goes around it and takes longer.
+lambda = 1 crosses the blind region, lambda = 300 goes around it and takes longer. With the pooled
+blind outcomes (``risk.entry_outcomes: pooled``): the conditioned default crosses at both lambdas
+(docs/ARCHITECTURE.md §7.3).
 """
 
 import json
@@ -18,7 +20,7 @@ pytestmark = pytest.mark.slow
 def comparison(tmp_path_factory):
     out = tmp_path_factory.mktemp("case_study")
     code = main(["compare", "--scenario", "config/case_study.yaml", "--lambdas", "1", "300", "--out", str(out),
-                 "--in-process"])
+                 "--in-process", "--set", "risk.entry_outcomes=pooled"])
     entries = json.loads((out / "compare.json").read_text())
     return code, {e["lambda"]: e for e in entries}
 

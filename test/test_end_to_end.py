@@ -111,10 +111,12 @@ def test_two_lockstep_runs_are_identical(runs):
 
 def test_case_study_lambda_300_avoids_the_blind_region_under_ros(tmp_path):
     """The route matches lambda under ROS too: the case study at lambda = 300 goes around (no true pose
-    inside the blind box, never blind) and reproduces the in-process run."""
+    inside the blind box, never blind) and reproduces the in-process run. With the pooled blind outcomes
+    (the flip of docs/ARCHITECTURE.md §7.3; the conditioned default crosses at lambda = 300 too)."""
     out = tmp_path / "cs300"
     cmd = [sys.executable, "-m", "blind_planner.cli", "run", "--scenario", "config/case_study.yaml", "--set",
-           "risk.lambda=300", "--out", str(out), "--no-progress", "--launcher", "module", "--wall-limit", "600"]
+           "risk.lambda=300", "--set", "risk.entry_outcomes=pooled", "--out", str(out), "--no-progress",
+           "--launcher", "module", "--wall-limit", "600"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     metrics = json.loads((out / "metrics.json").read_text())
@@ -122,7 +124,8 @@ def test_case_study_lambda_300_avoids_the_blind_region_under_ros(tmp_path):
     box = Scenario.load("config/case_study.yaml").blind_regions[0]
     truth = _poses(out / "bag", "/ground_truth/pose")
     assert len(truth) > 100 and not any(box.contains(p) for p in truth)
-    reference = run_closed_loop(Scenario.load("config/case_study.yaml", ["risk.lambda=300"]))
+    reference = run_closed_loop(Scenario.load("config/case_study.yaml", ["risk.lambda=300",
+                                                                         "risk.entry_outcomes=pooled"]))
     assert metrics["traversal_time_s"] == reference.metrics["traversal_time_s"]
 
 

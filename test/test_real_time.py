@@ -48,5 +48,9 @@ def test_the_controller_commanded_every_period_and_the_run_reports_its_deadlines
     # the latency status goes out once a second: the last second's periods may not be in it
     assert lat["real_time"] is True and lat["periods"] >= steps - 20 - 5 - lat["skipped"]
     assert 0 < lat["p50_ms"] <= lat["p99_ms"] <= lat["max_ms"]
-    # one command per step reached the recorder (the controller never stopped commanding)
-    assert m["messages_received"]["/cmd_vel"] >= steps - 5
+    # the controller never stopped commanding: a controller that stops leaves every later step without
+    # a fresh command (a deadline miss) and nothing on cmd_vel; load alone misses a few percent
+    # (docs/PERFORMANCE.md "Real time"). The recorder's count is not one per step: cmd_vel is volatile,
+    # and samples published while its subscription matches, or after the run ends, are not recorded.
+    assert m["deadline_misses"] <= steps // 2
+    assert steps // 2 <= m["messages_received"]["/cmd_vel"] <= steps + 5

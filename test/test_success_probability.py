@@ -100,6 +100,7 @@ def _risky_world(oracle_world, p_fail: float):
     for info in doc.tiles.values():
         for b in info.blind_actions:
             b.outcomes = {b.successor: 1.0 - p_fail, FAILURE: p_fail}
+            b.entry_outcomes = b.entry_time_bounds = None   # every entry sees the outcomes set here
     return s, doc
 
 

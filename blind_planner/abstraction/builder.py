@@ -14,7 +14,9 @@ models (the identification node's algorithm, free of ROS).
   (rollout of the executed schedule by default, the paper's volume ratio kept alongside), and the
   time cost T from the same rollouts (``risk.blind_time``: their mean first-exit time by default, or
   their upper ``risk.time_quantile``, or ``margin``: the worst case over the certified set,
-  docs/ARCHITECTURE.md §4.7, §9.8).
+  docs/ARCHITECTURE.md §4.7, §9.8). With ``risk.entry_outcomes: conditioned`` (default) every blind
+  action also carries its outcomes and time per entry facet, from rollouts entering through that facet
+  (docs/ARCHITECTURE.md §4.7 "Entry-conditioned outcomes"; the pooled ones stay for an unknown entry).
 
 Blind-tile results depend on the tile, the facet and Theta (the nearest identified tile's model and
 its distance). They are cached per (tile, facet) and re-solved only when the nearest identified
@@ -26,6 +28,7 @@ radii (proportional to the distance, eps_c to its square) little.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
@@ -36,6 +39,7 @@ from blind_planner.abstraction.document import (
     BOUNDARY,
     CERTIFIED,
     EXCLUDED,
+    EXPLORABLE,
     FAILURE,
     UNCERTAIN,
     Abstraction,
@@ -60,6 +64,9 @@ REFRESH_TOL = 1e-9
 #: Relative slack on tile sizes when deciding that a facet is larger than the neighbour's entry facet
 #: (tile sizes are powers-of-two fractions of the coarse size; the slack absorbs their rounding).
 SIZE_RTOL = 1e-9
+#: Exit margin (m/s) of the fit's own test that makes an uncertified facet of an identified tile
+#: EXPLORABLE (:meth:`AbstractionBuilder._explorable_facets`, docs/ARCHITECTURE.md §4.11).
+EXPLORE_EXIT_MARGIN = 1e-3
 
 #: Blind-facet results of this process by their exact inputs (tile id, box, facet, Theta, input box,
 #: margins, risk settings), least recently used dropped first: a facet whose Theta did not change is
@@ -86,6 +93,23 @@ def blind_facet_seed(risk_seed: int, tile_id: int, facet: int) -> int:
     return int(risk_seed) + SEED_TILE_STRIDE * int(tile_id) + SEED_FACET_STRIDE * int(facet)
 
 
+def blind_entry_seed(risk_seed: int, tile_id: int, facet: int, entry_facet: int) -> list[int]:
+    """Seed of the entry-conditioned rollouts of ``(tile_id, facet)`` entered through ``entry_facet``:
+    the entropy ``[blind_facet_seed, 1 + entry_facet]`` (a stream of its own, distinct from every int seed)."""
+    return [blind_facet_seed(risk_seed, tile_id, facet), 1 + int(entry_facet)]
+
+
+@dataclass(frozen=True)
+class EntryOutcome:
+    """Outcomes of one blind action for one entry facet (docs/ARCHITECTURE.md §4.7 "Entry-conditioned outcomes")."""
+
+    p_facets: np.ndarray              # (2n,) exit probability per facet from this entry
+    stuck: float
+    time_bound: float                 # s, the time cost T from this entry (risk.blind_time)
+    expected_time: float = float("nan")
+    quantile_time: float = float("nan")
+
+
 @dataclass(frozen=True)
 class BlindFacetSolution:
     """The cached, neighbour-independent result for one (blind tile, exit facet)."""
@@ -100,6 +124,8 @@ class BlindFacetSolution:
     worst_case_time: float = float("nan")   # s, width / worst-case exit speed over Theta_reach (§9.8)
     expected_time: float = float("nan")     # s, mean first-exit time of the rollouts of the played schedule
     quantile_time: float = float("nan")     # s, their upper risk.time_quantile
+    #: entry facet -> outcomes from that entry (risk.entry_outcomes conditioned; empty when pooled)
+    entries: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -130,7 +156,8 @@ def _copy_blind_actions(info: TileInfo, source: Abstraction | None, tiles: dict[
     if prev is None:
         return False
     info.blind_actions = [b for b in prev.blind_actions
-                          if b.successor in tiles and all(k == FAILURE or k in tiles for k in b.outcomes)]
+                          if b.successor in tiles and all(k == FAILURE or k in tiles for o in
+                                                          (b.outcomes, *(b.entry_outcomes or {}).values()) for k in o)]
     return bool(info.blind_actions)
 
 
@@ -172,6 +199,8 @@ class AbstractionBuilder:
         self.bounds_reference = rp["bounds_reference"]
         rk = scenario["risk"]
         self.estimator = rk["estimator"]
+        #: conditioned: blind outcomes per entry facet too (docs/ARCHITECTURE.md §4.7) | pooled
+        self.entry_outcomes = rk["entry_outcomes"]
         self.n_samples = int(rk["n_samples"])
         self.risk_seed = int(rk["seed"])
         self.blind_exit_margin = float(rk["blind_exit_margin"])
@@ -181,6 +210,7 @@ class AbstractionBuilder:
         self.blind_method = "alternating"
         ex = scenario["exploration"]
         self.C_u, self.beta_u, self.p_prior = float(ex["C_u"]), float(ex["beta_u"]), float(ex["p_prior"])
+        self.explore_uncertified = ex["uncertified_facets"] == "explore"
         self.dt = scenario.dt
 
     # ------------------------------------------------------------------ updates
@@ -320,6 +350,9 @@ class AbstractionBuilder:
                 feasible, controls[t], times = self._certify_with_error(p.box(t), self.models[t], self.errors[t])
                 labels[t] = [CERTIFIED if feasible[k] else EXCLUDED for k in range(2 * p.n)]
                 exit_time[t] = np.where(feasible, times, np.inf)
+        uncertified = [t for t in ident
+                       if any(label == EXCLUDED and p.neighbors(t, k) for k, label in enumerate(labels[t]))]
+        explorable = self._explorable_facets(uncertified, labels, controls) if self.explore_uncertified else 0
         stats.identified_tiles = len(ident)
         if pred:
             lab, times = self._predicted_labels(pred)
@@ -338,7 +371,7 @@ class AbstractionBuilder:
                     continue
                 for nb in nbrs:
                     label = labels[t][k]
-                    if len(nbrs) > 1 or self._facet_larger(t, k, nb.tile_id):
+                    if label != EXPLORABLE and (len(nbrs) > 1 or self._facet_larger(t, k, nb.tile_id)):
                         label = UNCERTAIN   # paper §III-C: facet larger than the neighbour's entry facet
                     edges.append((t, k, nb.tile_id, label))
         if edges:
@@ -348,6 +381,13 @@ class AbstractionBuilder:
             length = np.array([p.box(e[0]).size[e[1] // 2] for e in edges])
             w_unc = edge_weights.uncertain_edge_weights(e_from, e_to, unc, length, self.C_u, self.beta_u,
                                                         self.p_prior)
+            explore = np.array([e[3] == EXPLORABLE for e in edges])
+            if explore.any():
+                # EXPLORABLE edges weighed as uncertain ones (paper §III-C); computed apart so that the
+                # weights of the other uncertain edges stay what they are without them
+                w_exp = edge_weights.uncertain_edge_weights(e_from, e_to, unc | explore, length, self.C_u,
+                                                            self.beta_u, self.p_prior)
+                w_unc = np.where(explore, w_exp, w_unc)
             for i, (t, k, nb, label) in enumerate(edges):
                 cost = float(exit_time[t][k]) if label == CERTIFIED else float(w_unc[i])
                 vc = controls[t][k] if t in controls else None
@@ -356,6 +396,7 @@ class AbstractionBuilder:
                 infos[t].observed_actions.append(ObservedAction(k, nb, label, cost, vc))
         for t in ident + pred:
             infos[t].facet_labels = labels[t]
+        stats.details["explorable_facets"] = explorable
         if solve_blind:
             for t in blind:
                 self._blind_tile(infos[t], stats)
@@ -408,6 +449,37 @@ class AbstractionBuilder:
         times = edge_weights.certified_time_bound(lo, hi, fr.exit_speed_guaranteed)
         return fr.feasible[0], fr.vertex_controls[0] + u_ref, times[0]
 
+    def _explorable_facets(self, tiles: list[int], labels: dict, controls: dict) -> int:
+        """Relabel EXCLUDED facets of identified ``tiles`` that the fit itself reaches as EXPLORABLE.
+
+        The test is the fit's own: paper eqs. reachOriginal1-4 for the identified model alone, exit margin
+        :data:`EXPLORE_EXIT_MARGIN`, without the identification error, and without the side margin and
+        the within-tile remainder except in tiles at the workspace boundary, where a side exit ends the
+        run. Such a facet fails certification only by the margins and bounds, which more samples or
+        smaller tiles shrink. Its vertex controls become the fit's. Returns how many were relabelled.
+        """
+        if not tiles:
+            return 0
+        p = self.partition
+        lo = np.array([p.box(t).lo for t in tiles])
+        hi = np.array([p.box(t).hi for t in tiles])
+        batch = reachability.ModelBatch.from_models([self.models[t] for t in tiles])
+        ws = p.workspace
+        at_wall = np.any(np.isclose(lo, ws.lo) | np.isclose(hi, ws.hi), axis=1)
+        rem = reachability.tile_remainder(lo, hi, batch.x_ref, self.input_box, self.L_df, self.L_g)
+        fr = reachability.facet_reachability(lo, hi, batch, self.input_box, exit_margin=EXPLORE_EXIT_MARGIN,
+                                             side_margin=np.where(at_wall, self.side_margin, 0.0),
+                                             remainder=np.where(at_wall, rem, 0.0))
+        count = 0
+        for i, t in enumerate(tiles):
+            for k in range(2 * p.n):
+                if labels[t][k] == EXCLUDED and fr.feasible[i, k] and p.neighbors(t, k):   # not a boundary facet
+                    labels[t][k] = EXPLORABLE
+                    controls[t] = np.array(controls[t], dtype=float, copy=True)
+                    controls[t][k] = fr.vertex_controls[i, k]
+                    count += 1
+        return count
+
     def _facet_larger(self, tile: int, k: int, nbr: int) -> bool:
         mine = self.partition.box(tile)
         theirs = self.partition.box(nbr)
@@ -446,6 +518,9 @@ class AbstractionBuilder:
         box = info.box
         near = self.nearest_identified(box.center)
         labels = []
+        # entry facets with a neighbour: where the tile can be entered from (conditioned outcomes only)
+        entries = tuple(j for j in range(2 * p.n) if p.neighbors(info.tile_id, j)) \
+            if self.entry_outcomes == "conditioned" else ()
         for k in range(2 * p.n):
             nbrs = p.neighbors(info.tile_id, k)
             if not nbrs or near is None:
@@ -466,6 +541,9 @@ class AbstractionBuilder:
             else:
                 theta = predicted_model_set(ref_model, box.center, self.L_df, self.L_g)
                 solved = self._solve_blind_facet(info.tile_id, box, k, theta)
+                if solved is not None and entries:
+                    solved = dataclasses.replace(solved, entries=self._solve_blind_entries(
+                        info.tile_id, box, k, theta, [j for j in entries if j != k], solved))
                 self._blind_cache[(info.tile_id, k)] = (dist, solved, ref_id, ref_model)
                 stats.blind_solved += 1
             if solved is None:
@@ -473,11 +551,18 @@ class AbstractionBuilder:
                 continue
             labels.append(CERTIFIED)
             intended = max(nbrs, key=lambda nb: (self._overlap(nb), -nb.tile_id)).tile_id
-            outcomes = self._facet_outcomes(info.tile_id, solved.p_facets, solved.stuck)
+            # the intended tile is always an outcome (probability 0 when no sample reaches it: a risky
+            # action, still one the SSP can weigh)
+            outcomes = _with_intended(self._facet_outcomes(info.tile_id, solved.p_facets, solved.stuck), intended)
             paper = self._facet_outcomes(info.tile_id, solved.p_paper)
+            entry_out = entry_T = None
+            if entries:
+                entry_out = {j: _with_intended(self._facet_outcomes(info.tile_id, e.p_facets, e.stuck), intended)
+                             for j, e in solved.entries.items()}
+                entry_T = {j: e.time_bound for j, e in solved.entries.items()}
             info.blind_actions.append(BlindAction(k, intended, solved.time_bound, solved.model, solved.vertex_inputs,
                                                   outcomes, paper, solved.log_volume_ratio, solved.worst_case_time,
-                                                  solved.expected_time, solved.quantile_time))
+                                                  solved.expected_time, solved.quantile_time, entry_out, entry_T))
         info.facet_labels = labels
 
     @staticmethod
@@ -485,15 +570,18 @@ class AbstractionBuilder:
         extent = np.asarray(nb.overlap_hi) - np.asarray(nb.overlap_lo)
         return float(np.prod(extent[extent > 0])) if np.any(extent > 0) else 0.0
 
-    def _blind_facet_key(self, tile_id: int, box: Box, k: int, theta: ModelSet) -> bytes:
+    def _blind_facet_key(self, tile_id: int, box: Box, k: int, theta: ModelSet, entry: int | None = None) -> bytes:
         """Everything a blind-facet result depends on: the seed's tile id, the box, the facet, Theta,
-        the input box, the margins and the risk settings (see :data:`BLIND_FACET_CACHE_SIZE`)."""
+        the input box, the margins and the risk settings (see :data:`BLIND_FACET_CACHE_SIZE`); with
+        ``entry``, the key of the outcomes entered through that facet (:meth:`_solve_blind_entry`)."""
         c = theta.center
         arrays = (box.lo, box.hi, c.A, c.B, c.c, c.x_ref, self.input_box.lo, self.input_box.hi,
                   np.array([theta.eps_A, theta.eps_B, theta.eps_c, self.side_margin, self.blind_exit_margin, self.dt],
                            dtype=float))
         head = repr((int(tile_id), int(k), self.blind_method, self.estimator, self.n_samples, self.risk_seed,
                      self.robust_schedule, *self._blind_time_rule()))
+        if entry is not None:
+            head += repr(("entry", int(entry), exit_probability_spread()))
         return head.encode() + b"".join(np.ascontiguousarray(a, dtype=float).tobytes() for a in arrays)
 
     def _solve_blind_facet(self, tile_id: int, box: Box, k: int, theta: ModelSet) -> BlindFacetSolution | None:
@@ -507,6 +595,47 @@ class AbstractionBuilder:
         while len(_BLIND_FACET_CACHE) > BLIND_FACET_CACHE_SIZE:
             _BLIND_FACET_CACHE.popitem(last=False)
         return solved
+
+    def _solve_blind_entries(self, tile_id: int, box: Box, k: int, theta: ModelSet, js: list[int],
+                             solved: BlindFacetSolution) -> dict[int, EntryOutcome]:
+        """Outcomes and time of the action ``(tile, k)`` (pooled result ``solved``) entered through each
+        facet of ``js`` (docs/ARCHITECTURE.md §4.7 "Entry-conditioned outcomes"), each cached by the facet's
+        key plus its entry. Rollouts from :func:`~blind_planner.blind.exit_probability.facet_entry_states`
+        (seed :func:`blind_entry_seed`; the entries not cached are rolled out together) give the
+        probabilities and the time; with ``risk.estimator: paper`` the probabilities are the paper's
+        (they do not depend on the entry). An entry from which no rollout sample leaves the tile is left
+        out (its state uses the pooled outcome)."""
+        from types import SimpleNamespace
+
+        from blind_planner.blind import exit_probability
+
+        keys = {j: self._blind_facet_key(tile_id, box, k, theta, entry=j) for j in js}
+        todo = [j for j in js if keys[j] not in _BLIND_FACET_CACHE]
+        rule, q = self._blind_time_rule()
+        if todo and self.estimator == "paper" and rule == "margin":   # nothing depends on the entry
+            for j in todo:
+                _BLIND_FACET_CACHE[keys[j]] = EntryOutcome(solved.p_facets, solved.stuck, solved.time_bound,
+                                                           solved.expected_time, solved.quantile_time)
+        elif todo:
+            sol = SimpleNamespace(admissible=True, model=solved.model, vertex_inputs=solved.vertex_inputs)
+            rolls = exit_probability.tile_entries_rollout_probabilities(
+                box, k, todo, sol, theta, self.dt, n_samples=self.n_samples,
+                seeds=[blind_entry_seed(self.risk_seed, tile_id, k, j) for j in todo], robust=self.robust_schedule,
+                input_box=self.input_box)
+            for j, roll in rolls.items():
+                t_mean, t_q = roll.mean_exit_time, roll.exit_time_quantile(q)
+                T = {"margin": solved.worst_case_time, "mean": t_mean, "quantile": t_q}[rule]
+                p_facets, stuck = (solved.p_facets, 0.0) if self.estimator == "paper" else (roll.p, roll.stuck)
+                _BLIND_FACET_CACHE[keys[j]] = None if not np.isfinite(T) else EntryOutcome(
+                    np.asarray(p_facets, dtype=float), float(stuck), float(T), float(t_mean), float(t_q))
+        out = {}
+        for j in js:
+            _BLIND_FACET_CACHE.move_to_end(keys[j])
+            if _BLIND_FACET_CACHE[keys[j]] is not None:
+                out[j] = _BLIND_FACET_CACHE[keys[j]]
+        while len(_BLIND_FACET_CACHE) > BLIND_FACET_CACHE_SIZE:
+            _BLIND_FACET_CACHE.popitem(last=False)
+        return out
 
     def _solve_blind_facet_uncached(self, tile_id: int, box: Box, k: int, theta: ModelSet) -> BlindFacetSolution | None:
         from blind_planner.blind import exit_probability
@@ -567,4 +696,17 @@ class AbstractionBuilder:
         return {d: v / total for d, v in out.items()} if total > 0 else {FAILURE: 1.0}
 
 
-__all__ = ["AbstractionBuilder", "BuildStats", "blind_facet_seed", "entry_facet_index"]
+def exit_probability_spread() -> float:
+    """The entry-point spread of the conditioned rollouts (part of their cache key)."""
+    from blind_planner.blind.exit_probability import ENTRY_SPREAD
+    return float(ENTRY_SPREAD)
+
+
+def _with_intended(outcomes: dict, intended: int) -> dict:
+    """``outcomes`` with the intended tile as a key (probability 0 appended when no sample reached it)."""
+    if intended not in outcomes:
+        outcomes[intended] = 0.0
+    return outcomes
+
+
+__all__ = ["AbstractionBuilder", "BuildStats", "blind_entry_seed", "blind_facet_seed", "entry_facet_index"]

@@ -13,6 +13,7 @@ action per neighbour (and those are uncertain, paper §III-C).
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -23,8 +24,11 @@ from blind_planner.models.affine import AffineModel
 
 FAILURE = "failure"
 
-#: Facet labels.
+#: Facet labels. EXPLORABLE: a facet of an identified tile that the fit reaches but its certification
+#: (margins, within-tile remainder, identification error) does not; planned as an uncertain transition
+#: (docs/ARCHITECTURE.md §4.11).
 CERTIFIED, UNCERTAIN, EXCLUDED, BOUNDARY = "certified", "uncertain", "excluded", "boundary"
+EXPLORABLE = "explorable"
 
 
 def _finite_or_none(v: float | None) -> float | None:
@@ -38,7 +42,7 @@ class ObservedAction:
 
     facet: int
     successor: int
-    label: str                      # CERTIFIED or UNCERTAIN
+    label: str                      # CERTIFIED, UNCERTAIN or EXPLORABLE
     cost: float                     # s (time bound) or exploration weight (paper eq. uncertainWeights)
     vertex_controls: np.ndarray | None = None   # (2^n, m), certified facets of identified tiles
 
@@ -71,17 +75,26 @@ class BlindAction:
     #: (NaN when no rollout was run: risk.estimator paper with risk.blind_time margin)
     expected_time: float = float("nan")
     quantile_time: float = float("nan")
+    #: entry facet -> outcomes (as ``outcomes``) and time cost T (s) of the action entered through that
+    #: facet (``risk.entry_outcomes: conditioned``, docs/ARCHITECTURE.md §4.7); None: pooled only. An
+    #: entry not listed (the exit facet itself, or one no rollout sample left from) uses ``outcomes``.
+    entry_outcomes: dict | None = None
+    entry_time_bounds: dict | None = None
 
     def to_dict(self) -> dict:
         def enc(o: dict | None):
             return None if o is None else {str(k): float(v) for k, v in o.items()}
-        return {"facet": self.facet, "successor": self.successor, "time_bound": float(self.time_bound),
-                "nominal": self.nominal.to_dict(), "vertex_inputs": np.asarray(self.vertex_inputs).tolist(),
-                "outcomes": enc(self.outcomes), "paper_outcomes": enc(self.paper_outcomes),
-                "log_volume_ratio": float(self.log_volume_ratio),
-                "worst_case_time": _finite_or_none(self.worst_case_time),
-                "expected_time": _finite_or_none(self.expected_time),
-                "quantile_time": _finite_or_none(self.quantile_time)}
+        d = {"facet": self.facet, "successor": self.successor, "time_bound": float(self.time_bound),
+             "nominal": self.nominal.to_dict(), "vertex_inputs": np.asarray(self.vertex_inputs).tolist(),
+             "outcomes": enc(self.outcomes), "paper_outcomes": enc(self.paper_outcomes),
+             "log_volume_ratio": float(self.log_volume_ratio),
+             "worst_case_time": _finite_or_none(self.worst_case_time),
+             "expected_time": _finite_or_none(self.expected_time),
+             "quantile_time": _finite_or_none(self.quantile_time)}
+        if self.entry_outcomes is not None:   # absent when pooled: the document is the one before issue 14
+            d["entry_outcomes"] = {str(j): enc(o) for j, o in sorted(self.entry_outcomes.items())}
+            d["entry_time_bounds"] = {str(j): float(t) for j, t in sorted((self.entry_time_bounds or {}).items())}
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> BlindAction:
@@ -91,10 +104,28 @@ class BlindAction:
         def time(key: str) -> float:
             v = d.get(key)
             return float("nan") if v is None else float(v)
-        return cls(int(d["facet"]), int(d["successor"]), float(d["time_bound"]), AffineModel.from_dict(d["nominal"]),
-                   np.asarray(d["vertex_inputs"], dtype=float), dec(d["outcomes"]), dec(d.get("paper_outcomes")),
-                   float(d.get("log_volume_ratio", 0.0)), time("worst_case_time"), time("expected_time"),
-                   time("quantile_time"))
+        action = cls(int(d["facet"]), int(d["successor"]), float(d["time_bound"]),
+                     AffineModel.from_dict(d["nominal"]), np.asarray(d["vertex_inputs"], dtype=float),
+                     dec(d["outcomes"]), dec(d.get("paper_outcomes")), float(d.get("log_volume_ratio", 0.0)),
+                     time("worst_case_time"), time("expected_time"), time("quantile_time"))
+        if d.get("entry_outcomes") is not None:
+            n_facets = 2 * int(round(np.log2(max(1, action.vertex_inputs.shape[0]))))
+            eo = {_facet_key(j, n_facets, action.facet): dec(o) for j, o in d["entry_outcomes"].items()}
+            et = {_facet_key(j, n_facets, action.facet): float(t) for j, t in d.get("entry_time_bounds", {}).items()}
+            if set(eo) != set(et) or any(o is None or not o for o in eo.values()):
+                raise ValueError("entry_outcomes and entry_time_bounds must name the same entry facets, "
+                                 "each with outcomes")
+            action.entry_outcomes, action.entry_time_bounds = eo, et
+        return action
+
+
+def _facet_key(text, n_facets: int, exit_facet: int) -> int:
+    """An entry-facet key of a document (a decimal string): an int in [0, n_facets), not ``exit_facet``."""
+    if not isinstance(text, str) or not re.fullmatch("[0-9]+", text) or not 0 <= int(text) < n_facets \
+            or int(text) == exit_facet:
+        raise ValueError(f"entry facet key {text!r}: expected a facet index in [0, {n_facets}) other than "
+                         f"the exit facet {exit_facet}")
+    return int(text)
 
 
 @dataclass
@@ -152,6 +183,20 @@ class Abstraction:
                 best = tid
         return best
 
+    def facing_facet(self, tile: int, other: int) -> int | None:
+        """The facet of ``tile`` across which ``other`` lies (their boxes share an (n-1)-dimensional
+        face there), or None when they are not face neighbours."""
+        a, b = self.tiles[tile].box, self.tiles[other].box
+        tol = 1e-9 * float(max(np.max(a.size), np.max(b.size)))
+        overlap = np.minimum(a.hi, b.hi) - np.maximum(a.lo, b.lo)
+        for axis in range(a.n):
+            if np.all(np.delete(overlap, axis) > tol):
+                if abs(a.hi[axis] - b.lo[axis]) <= tol:
+                    return 2 * axis + 1
+                if abs(a.lo[axis] - b.hi[axis]) <= tol:
+                    return 2 * axis
+        return None
+
     def to_dict(self) -> dict:
         return {"version": self.version, "stamp_ns": self.stamp_ns, "target_tile": self.target_tile,
                 "partition_version": self.partition_version,
@@ -184,8 +229,29 @@ class Policy:
     #: the blind actions the policy may take whose boundary exits carry its failure probability, largest
     #: share first: {"tile", "facet", "successor", "p_failure" (FAILURE outcome when taken), "share"}
     risky_actions: list[dict] = field(default_factory=list)
+    #: (blind tile, entry facet) -> (facet, intended successor): the action of the SSP state of a blind tile
+    #: entered through that facet (``risk.entry_outcomes: conditioned``, docs/ARCHITECTURE.md §4.8); ``actions``
+    #: holds a blind tile's unknown-entry action. Serialised with "tile:facet" keys.
+    entry_actions: dict[tuple[int, int], tuple[int, int]] = field(default_factory=dict)
+
+    def route_facets(self) -> list[int | None]:
+        """The facet by which each tile of ``route`` but the last is left: of the action (the tile's, or one
+        of its entry actions) whose intended successor is the next route tile; None where there is none."""
+        out: list[int | None] = []
+        for tile, nxt in zip(self.route, self.route[1:]):
+            candidates = [self.actions[tile]] if tile in self.actions else []
+            candidates += [a for (t, _), a in sorted(self.entry_actions.items()) if t == tile]
+            out.append(next((int(f) for f, s in candidates if s == nxt), None))
+        return out
 
     def to_dict(self) -> dict:
+        d = self._to_dict()
+        if self.entry_actions:   # absent when empty: a pooled policy's document is the one before issue 14
+            d["entry_actions"] = {f"{int(t)}:{int(j)}": [int(f), int(s)]
+                                  for (t, j), (f, s) in sorted(self.entry_actions.items())}
+        return d
+
+    def _to_dict(self) -> dict:
         return {"version": self.version, "abstraction_version": self.abstraction_version, "stamp_ns": self.stamp_ns,
                 "start_tile": self.start_tile, "lambda": self.lam,
                 "actions": {str(k): [int(f), int(s)] for k, (f, s) in sorted(self.actions.items())},
@@ -210,7 +276,27 @@ class Policy:
                    opt("success_probability"), opt("expected_time_s"),
                    [{"tile": int(r["tile"]), "facet": int(r["facet"]), "successor": int(r["successor"]),
                      "p_failure": float(r["p_failure"]), "share": float(r["share"])}
-                    for r in d.get("risky_actions", [])])
+                    for r in d.get("risky_actions", [])],
+                   {_entry_key(k): _action_pair(v) for k, v in (d.get("entry_actions") or {}).items()})
+
+
+_ENTRY_KEY = re.compile(r"([0-9]+):([0-9]+)")
+
+
+def _entry_key(text) -> tuple[int, int]:
+    """``"tile:facet"`` -> ``(tile, facet)``; ValueError for anything else (signs, spaces, extra parts)."""
+    m = _ENTRY_KEY.fullmatch(text) if isinstance(text, str) else None
+    if m is None:
+        raise ValueError(f"entry_actions key {str(text)[:40]!r}: expected 'tile:facet' (two non-negative integers)")
+    return int(m.group(1)), int(m.group(2))
+
+
+def _action_pair(v) -> tuple[int, int]:
+    """``[facet, successor]`` -> ``(facet, successor)`` (two integers)."""
+    if not isinstance(v, (list, tuple)) or len(v) != 2 or not all(isinstance(x, int) and not isinstance(x, bool)
+                                                                  for x in v):
+        raise ValueError(f"entry_actions value {str(v)[:40]!r}: expected [facet, successor] (two integers)")
+    return int(v[0]), int(v[1])
 
 
 #: What ``from_dict`` raises on a structurally wrong document (missing keys, wrong types or shapes).

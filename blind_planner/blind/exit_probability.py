@@ -587,6 +587,102 @@ def default_entry_states(box: Box, exit_facet: int, inset: float = 1e-9) -> np.n
     return np.array([p + inset * (box.center - p) for p in pts])
 
 
+#: Entry points of an entry-conditioned rollout (:func:`facet_entry_states`): the facet centre and the
+#: points this fraction of the way from it to the facet's corners (the middle of the facet, where the
+#: reach law of an observed tile or a blind leg aiming at a facet's middle crosses it).
+ENTRY_SPREAD = 0.5
+
+
+def facet_entry_states(box: Box, entry_facet: int, spread: float = ENTRY_SPREAD, inset: float = 1e-9) -> np.ndarray:
+    """``(1 + 2^(n-1), n)`` entry states on facet ``entry_facet``: its centre and the points ``spread``
+    of the way from the centre to each of its corners (only the centre when ``spread`` is 0), moved
+    ``inset`` (relative) inside, as :func:`default_entry_states` (docs/ARCHITECTURE.md §4.7
+    "Entry-conditioned outcomes")."""
+    if not 0 <= int(entry_facet) < 2 * box.n:
+        raise ValueError(f"entry_facet: expected a facet index in [0, {2 * box.n}), got {entry_facet}")
+    if not 0.0 <= float(spread) <= 1.0:
+        raise ValueError(f"spread: expected a fraction in [0, 1], got {spread}")
+    centre = box.facet_center(int(entry_facet))
+    pts = [centre]
+    if spread > 0:
+        pts += [centre + float(spread) * (v - centre) for v in box.vertices[box.facet_vertex_indices(int(entry_facet))]]
+    return np.array([p + inset * (box.center - p) for p in pts])
+
+
+def tile_entry_rollout_probabilities(
+    box: Box,
+    exit_facet: int,
+    entry_facet: int,
+    solution,
+    theta: ModelSet,
+    dt: float,
+    n_samples: int = 10_000,
+    seed=0,
+    spread: float = ENTRY_SPREAD,
+    **kwargs,
+) -> ExitProbabilities:
+    """Rollout probabilities and exit times of one blind action entered through ``entry_facet``
+    (beyond the paper, docs/ARCHITECTURE.md §4.7 "Entry-conditioned outcomes"): as
+    :func:`tile_rollout_probabilities` with the entry states :func:`facet_entry_states` of that facet,
+    each playing the schedule built from it (``kwargs``: robust, input_box, max_time, substeps)."""
+    return tile_entries_rollout_probabilities(box, exit_facet, [entry_facet], solution, theta, dt, n_samples,
+                                              [seed], spread, **kwargs)[int(entry_facet)]
+
+
+def tile_entries_rollout_probabilities(
+    box: Box,
+    exit_facet: int,
+    entry_facets,
+    solution,
+    theta: ModelSet,
+    dt: float,
+    n_samples: int = 10_000,
+    seeds=None,
+    spread: float = ENTRY_SPREAD,
+    robust: bool = False,
+    input_box: Box | None = None,
+    max_time: float = MAX_SCHEDULE_TIME_S,
+    substeps: int = ROLLOUT_SUBSTEPS,
+) -> dict[int, ExitProbabilities]:
+    """:func:`tile_entry_rollout_probabilities` for each of ``entry_facets`` (seed ``seeds[i]``, default
+    the facet index), every entry's samples rolled out in one time loop (:func:`rollout_first_exit_entries`,
+    the same counts as one call per entry facet). Per facet: ``n_samples`` split evenly over its entry
+    states (seeded per state, as :func:`tile_rollout_probabilities` does) and pooled."""
+    if not getattr(solution, "admissible", False) or solution.model is None:
+        raise ValueError("tile_entries_rollout_probabilities: the solution is inadmissible (no model / inputs)")
+    facets = [int(j) for j in entry_facets]
+    if int(exit_facet) in facets:
+        raise ValueError(f"entry_facets {facets}: the exit facet {exit_facet} cannot be an entry")
+    seeds = facets if seeds is None else list(seeds)
+    leg = Leg(box, exit_facet, solution.model, solution.vertex_inputs, input_box=input_box)
+    legs = robust_legs([leg], input_box) if robust else [leg]
+    groups, schedules, samples, entries = [], [], [], []
+    for j, seed in zip(facets, seeds):
+        pts = facet_entry_states(box, j, spread)
+        per = max(1, n_samples // len(pts))
+        sub = np.random.default_rng(seed).integers(0, 2**63 - 1, size=len(pts))
+        groups.append((j, len(schedules), len(pts), per))
+        for x0, sd in zip(pts, sub):
+            schedules.append(build_schedule(x0, legs, dt, max_time))
+            samples.append(sample_model_set(theta, per, np.random.default_rng(int(sd))))
+            entries.append(x0)
+    results = rollout_first_exit_entries(box, schedules, samples, theta.center.x_ref, entries, substeps)
+    out = {}
+    for j, first, count, per in groups:
+        counts = np.zeros(2 * box.n)
+        n_stuck, total, exit_times = 0.0, 0, []
+        for (labels, times, _), schedule in zip(results[first:first + count], schedules[first:first + count]):
+            counts += np.rint(np.array([np.sum(labels == k) for k in range(2 * box.n)]) / per * per)
+            n_stuck += float(np.mean(labels < 0)) * per
+            total += per
+            exit_times.append(times[labels >= 0] - schedule.t0)
+        raw = counts / total
+        out[j] = ExitProbabilities(raw.copy(), wilson_halfwidth(counts, total), raw, total, float(n_stuck / total),
+                                   "rollout_robust" if robust else "rollout", False,
+                                   np.sort(np.concatenate(exit_times)))
+    return out
+
+
 def tile_rollout_probabilities(
     box: Box,
     exit_facet: int,

@@ -2,7 +2,11 @@
 
 Starting in the blind tile that contains the entry state, follow the policy's intended successors
 through blind tiles until the first observed tile (paper: ``a_k = pi*(v_k), v_{k+1} = tau(v_k,
-a_k)`` until ``v_K in V_obs``) and hand the legs to :func:`open_loop.build_schedule`.
+a_k)`` until ``v_K in V_obs``) and hand the legs to :func:`open_loop.build_schedule`. With entry-conditioned
+policies (``Policy.entry_actions``, docs/ARCHITECTURE.md §4.8) each blind tile plays the action of the
+facet it is entered through: the first one the facet facing the last observed tile, each next one the
+facet facing back across the previous leg's exit facet; unknown (RECOVER, no adjacent observed tile)
+or not in the policy: the tile's unknown-entry action ``Policy.actions``.
 
 RECOVER (a schedule ran out while still blind, docs/ARCHITECTURE.md §4.9) starts the fresh schedule
 in :func:`recovery_blind_tile`: the blind tile holding the dead-reckoned state, or, when dead
@@ -15,6 +19,7 @@ import numpy as np
 
 from blind_planner.abstraction.document import Abstraction, Policy
 from blind_planner.blind.schedule import MAX_SCHEDULE_TIME_S
+from blind_planner.geometry.partition import entry_facet_index
 
 #: Longest nominal blind sequence followed (guards against policy cycles).
 MAX_LEGS = 64
@@ -55,22 +60,42 @@ def recovery_blind_tile(state, abstraction: Abstraction) -> int | None:
     return best
 
 
+def entry_facet_of(abstraction: Abstraction, tile, last_observed_tile) -> int | None:
+    """The facet of blind ``tile`` it is entered through from ``last_observed_tile`` (the facet facing
+    it), or None (unknown: no such tile, or not a face neighbour)."""
+    if tile is None or last_observed_tile is None or last_observed_tile not in abstraction.tiles \
+            or tile not in abstraction.tiles:
+        return None
+    return abstraction.facing_facet(tile, last_observed_tile)
+
+
+def blind_action_of(policy: Policy, tile, entry: int | None):
+    """The policy's ``(facet, successor)`` at blind ``tile`` entered through ``entry`` (its entry
+    action, else the unknown-entry action), or None."""
+    action = policy.entry_actions.get((tile, entry)) if entry is not None else None
+    return policy.actions.get(tile) if action is None else action
+
+
 def nominal_blind_legs(entry_state, abstraction: Abstraction, policy: Policy, last_observed_tile=None,
                        start_tile=None):
     """``(legs, final_observed_tile)`` for the blind sequence starting at ``start_tile`` (default
-    :func:`first_blind_tile`).
+    :func:`first_blind_tile`, entered from ``last_observed_tile``; a given ``start_tile`` (RECOVER)
+    has an unknown entry). Each tile plays :func:`blind_action_of` its entry facet.
 
     Returns ``([], None)`` when there is no blind tile to start in or no usable policy action.
     """
     from blind_planner.blind.schedule import Leg
 
-    tile = first_blind_tile(entry_state, abstraction, policy, last_observed_tile) if start_tile is None \
-        else start_tile
+    if start_tile is None:
+        tile = first_blind_tile(entry_state, abstraction, policy, last_observed_tile)
+        entry = entry_facet_of(abstraction, tile, last_observed_tile)
+    else:
+        tile, entry = start_tile, None
     legs = []
     seen = set()
     while tile is not None and abstraction.tiles[tile].blind and tile not in seen and len(legs) < MAX_LEGS:
         seen.add(tile)
-        action = policy.actions.get(tile)
+        action = blind_action_of(policy, tile, entry)
         if action is None:
             return [], None
         facet, successor = action
@@ -80,7 +105,7 @@ def nominal_blind_legs(entry_state, abstraction: Abstraction, policy: Policy, la
             return [], None
         a = match[0]
         legs.append(Leg(info.box, facet, a.nominal, a.vertex_inputs, tile_id=tile))
-        tile = successor
+        tile, entry = successor, entry_facet_index(facet)
     if tile is None or abstraction.tiles[tile].blind:
         return [], None
     return legs, tile

@@ -163,6 +163,8 @@ class ControllerCore:
         self.last_x: np.ndarray | None = None
         self.last_u = np.zeros(scenario.m)
         self.last_tile: int | None = None
+        #: the tile located before ``last_tile`` was entered (which facet a blind tile was entered through)
+        self.entered_from: int | None = None
         self.last_model: AffineModel | None = None
         self.schedule = None
         self.schedule_t0_ns = 0
@@ -260,6 +262,8 @@ class ControllerCore:
                                "tile": tile})
             self.schedule = None
             self.expected_exit_tile = self.expected_exit_box = None
+        if tile != self.last_tile:
+            self.entered_from = self.last_tile
         self.last_x, self.last_tile = x, tile
         info = abstraction.tiles.get(tile) if (abstraction is not None and tile is not None) else None
         model = info.model if info is not None else None
@@ -276,8 +280,11 @@ class ControllerCore:
                                  Mode.DONE, tile, blind)
         if info is not None and info.blind:
             # Seen inside a blind tile (its box reaches beyond the blind region): feedback with the
-            # nominal model's reach law for the policy's blind action.
-            action = policy.actions.get(tile) if policy is not None else None
+            # nominal model's reach law for the policy's blind action, the one of the facet it was
+            # entered through (docs/ARCHITECTURE.md §4.7 "Entry-conditioned outcomes").
+            from blind_planner.cores.blind_route import blind_action_of, entry_facet_of
+            action = None if policy is None else \
+                blind_action_of(policy, tile, entry_facet_of(abstraction, tile, self.entered_from))
             for b in (info.blind_actions if action is not None else []):
                 if (b.facet, b.successor) == action:
                     return ControlOutput(interpolate_vertex_values(info.box, b.vertex_inputs, x), Mode.REACH,

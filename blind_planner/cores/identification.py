@@ -307,6 +307,12 @@ class IdentificationCore:
         due = self.goals.due(t_ns)
         if due is not None:
             self.pending_goal = due.goal
+        ws = self.builder.partition.workspace
+        measured = x   # the samples keep the measurement as it is
+        if x is not None and not ws.contains(x):
+            # A noisy pose of a robot at the wall: located in the wall's tile. (A robot that really left
+            # the workspace ends the run at this step: the simulator says so.)
+            x = np.clip(np.asarray(x, dtype=float), ws.lo, ws.hi)
         # A missing pose is either a short dropout (identifier and tile kept) or sight loss.
         dropout = x is None and self.dropouts.missing(u_prev)
         # 1. The previous step's sample is complete now that u_prev is known.
@@ -389,7 +395,7 @@ class IdentificationCore:
         if self.identifier is not None and x is not None:
             excitation = (self.identifier.base_input(x, t) if self.identifier is self._returning
                           else self.identifier.next_input(x, t))
-        self.last = (t, None if x is None else np.asarray(x, dtype=float))
+        self.last = (t, None if measured is None else np.asarray(measured, dtype=float))
         if self.identifier is not None and x is None and not dropout:
             # Sight lost while identifying: drop this identifier (its samples stop here), keeping a
             # bootstrap's fit (or at least its determined control model) as the next identification's prior.

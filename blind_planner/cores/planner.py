@@ -6,7 +6,10 @@ returns a new :class:`~blind_planner.abstraction.document.Policy`; otherwise it 
 unchanged). The policy carries its probability of reaching the goal tile rather than FAILURE, the
 blind actions whose boundary exits carry the rest, and its expected time under the time cost; a
 policy below ``risk.min_success_probability`` is refused as ``no_policy`` naming those actions
-(docs/ARCHITECTURE.md §4.8).
+(docs/ARCHITECTURE.md §4.8). When the abstraction's blind actions carry entry-conditioned outcomes
+(``risk.entry_outcomes: conditioned``), the SSP runs over the entry states of the blind tiles and the
+policy carries their actions (``Policy.entry_actions``); route, success probability and expected time
+are those of the augmented MDP.
 """
 
 from __future__ import annotations
@@ -15,13 +18,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from blind_planner.abstraction.document import FAILURE, Abstraction, Policy
+from blind_planner.abstraction.document import EXCLUDED, EXPLORABLE, FAILURE, UNCERTAIN, Abstraction, Policy
 from blind_planner.planning import transition_system as ts
 from blind_planner.scenario.config import Scenario
 from blind_planner.scenario.goals import GoalSchedule, ScheduledGoal, goal_problem
 
 #: Longest nominal route followed when publishing the plan (guards against policy cycles).
 MAX_ROUTE = 512
+#: Failed attempts after which an EXPLORABLE facet is not planned again (docs/ARCHITECTURE.md §4.11):
+#: more than one, since a pose noise near a facet can locate the robot in a neighbour for a step.
+EXPLORATION_ATTEMPTS = 2
 
 
 
@@ -38,20 +44,80 @@ class PlanOutput:
     reason: str | None = None
 
 
-def to_transition_inputs(abstraction: Abstraction):
+def to_transition_inputs(abstraction: Abstraction, failed_explorations=frozenset()):
     """Abstraction -> the planner-neutral inputs of :mod:`transition_system` (excluded facets,
-    which carry no finite cost, are left out)."""
+    which carry no finite cost, are left out; EXPLORABLE ones are uncertain transitions, except the
+    ``(tile, facet)`` pairs in ``failed_explorations``: docs/ARCHITECTURE.md §4.11). A blind action with
+    entry-conditioned outcomes gives one :class:`ts.BlindAction` per entry facet besides the unknown-entry
+    one, each naming the facet through which every outcome tile is reached (``outcome_facets``, for the
+    successor's entry state)."""
     nodes = [ts.TileNode(tid, info.box.center, info.blind) for tid, info in sorted(abstraction.tiles.items())]
     det, blind = [], []
+
+    def outcomes_of(o: dict) -> dict:
+        return {(ts.FAILURE if k == FAILURE else k): v for k, v in o.items()}
+
     for tid, info in sorted(abstraction.tiles.items()):
         for a in info.observed_actions:
+            if a.label == EXPLORABLE and (tid, a.facet) in failed_explorations:
+                continue
             if np.isfinite(a.cost):
-                det.append(ts.DeterministicAction(tid, a.facet, a.successor, float(a.cost), a.label))
+                label = UNCERTAIN if a.label == EXPLORABLE else a.label
+                det.append(ts.DeterministicAction(tid, a.facet, a.successor, float(a.cost), label))
+        for b in info.blind_actions:
+            if not np.isfinite(b.time_bound):
+                continue
+            if b.entry_outcomes is None:
+                blind.append(ts.BlindAction(tid, b.facet, b.successor, float(b.time_bound), outcomes_of(b.outcomes)))
+                continue
+            tiles = {k for o in (b.outcomes, *b.entry_outcomes.values()) for k in o
+                     if k != FAILURE and k != tid and k in abstraction.tiles}
+            facing = {k: f for k in sorted(tiles) if (f := abstraction.facing_facet(tid, k)) is not None}
+            blind.append(ts.BlindAction(tid, b.facet, b.successor, float(b.time_bound), outcomes_of(b.outcomes),
+                                        None, facing))
+            for j, o in sorted(b.entry_outcomes.items()):
+                T = float((b.entry_time_bounds or {}).get(j, np.nan))
+                if np.isfinite(T):
+                    blind.append(ts.BlindAction(tid, b.facet, b.successor, T, outcomes_of(o), int(j), facing))
+    return nodes, det, blind
+
+
+def blocking_facets(abstraction: Abstraction, start_tile: int, failed_explorations=frozenset(),
+                    limit: int = 10) -> list[dict]:
+    """The facets that separate what ``start_tile`` can reach from the rest (docs/ARCHITECTURE.md §4.11).
+
+    Reach is over every planned action (observed facets, EXPLORABLE ones but those in
+    ``failed_explorations``, and every outcome of the blind actions). A facet of a reachable tile that is
+    EXCLUDED, or EXPLORABLE and given up (``failed_explorations``), and faces a tile not reachable is one of
+    the facets that block the goal; at most ``limit``, in tile order, each with its ``label``.
+    """
+    succ: dict[int, set] = {}
+    for tid, info in abstraction.tiles.items():
+        nxt = succ.setdefault(tid, set())
+        nxt.update(a.successor for a in info.observed_actions
+                   if np.isfinite(a.cost) and not (a.label == EXPLORABLE and (tid, a.facet) in failed_explorations))
         for b in info.blind_actions:
             if np.isfinite(b.time_bound):
-                outcomes = {(ts.FAILURE if k == FAILURE else k): v for k, v in b.outcomes.items()}
-                blind.append(ts.BlindAction(tid, b.facet, b.successor, float(b.time_bound), outcomes))
-    return nodes, det, blind
+                for o in (b.outcomes, *(b.entry_outcomes or {}).values()):
+                    nxt.update(k for k, v in o.items() if k != FAILURE and v > 0)
+    seen, todo = {start_tile}, [start_tile]
+    while todo:
+        for nb in succ.get(todo.pop(), ()):
+            if nb not in seen and nb in abstraction.tiles:
+                seen.add(nb)
+                todo.append(nb)
+    out = []
+    for tid in sorted(seen):
+        for k, label in enumerate(abstraction.tiles[tid].facet_labels):
+            if not (label == EXCLUDED or (label == EXPLORABLE and (tid, k) in failed_explorations)):
+                continue
+            beyond = [int(nb) for nb in sorted(abstraction.tiles)
+                      if nb not in seen and abstraction.facing_facet(tid, nb) == k]
+            if beyond:
+                out.append({"tile": int(tid), "facet": int(k), "label": label, "neighbours": beyond})
+                if len(out) >= limit:
+                    return out
+    return out
 
 
 class PlannerCore:
@@ -71,6 +137,8 @@ class PlannerCore:
         self.version = 0
         self.tile: int | None = None
         self.last_solution = None
+        #: (tile, facet) -> attempts of an EXPLORABLE action that led elsewhere (§4.11)
+        self.exploration_attempts: dict[tuple[int, int], int] = {}
 
     def set_goal(self, goal) -> str | None:
         """Accept a new goal now (replanned at the next step), or return why it is rejected.
@@ -105,21 +173,22 @@ class PlannerCore:
         if x is not None:
             tile = abstraction.locate(x)
             if tile != self.tile:
+                self._note_exploration(abstraction, tile, events)
                 replan = True
                 self.tile = tile
         if not replan or self.tile is None:
             return PlanOutput(None)
         self._goal_changed = False
         goal_tile = abstraction.locate(self.goal)
-        nodes, det, blind = to_transition_inputs(abstraction)
-        system = ts.build_transition_system(nodes, det, blind, goal_tile, lam=self.lam, cost_model=self.cost_model,
-                                            failure_cost=self.failure_cost)
-        sol = system.solve()
-        self.last_solution = sol
+        system, sol = self._solve(abstraction, goal_tile)
         start_state = system.state_of[self.tile]
+        self.last_solution = sol
         if not np.isfinite(sol.values[start_state]):
-            reason = f"no proper policy from tile {self.tile} to the goal tile {goal_tile}"
-            events.append({"event": "no_policy", "tile": self.tile, "reason": reason})
+            blocking = blocking_facets(abstraction, self.tile, self.failed_explorations)
+            named = "; ".join(f"tile {b['tile']} facet {b['facet']} -> {b['neighbours']}" for b in blocking)
+            reason = (f"no proper policy from tile {self.tile} to the goal tile {goal_tile}"
+                      + (f"; blocked by the excluded facets {named}" if named else ""))
+            events.append({"event": "no_policy", "tile": self.tile, "reason": reason, "blocking_facets": blocking})
             return PlanOutput(None, events, True, reason)
         success = float(system.success_probability(sol)[start_state])
         risky = [{"tile": int(system.choice_tile[c]), "facet": int(system.choice_facet[c]),
@@ -144,31 +213,70 @@ class PlannerCore:
             if c >= 0:
                 _, facet, successor = system.mdp.actions[c]
                 actions[tid] = (int(facet), int(successor))
-        route = [self.tile]
-        while route[-1] != goal_tile and route[-1] in actions and len(route) < MAX_ROUTE:
-            nxt = actions[route[-1]][1]
-            if nxt in route:
+        entry_actions: dict[tuple[int, int], tuple[int, int]] = {}
+        for (tid, j), s in sorted(system.entry_state_of.items()):
+            c = int(sol.policy[s])
+            if c >= 0:
+                _, facet, successor = system.mdp.actions[c]
+                entry_actions[(int(tid), int(j))] = (int(facet), int(successor))
+        # the nominal route through the (entry) states of the policy's intended successors
+        route, s = [self.tile], start_state
+        while route[-1] != goal_tile and int(sol.policy[s]) >= 0 and len(route) < MAX_ROUTE:
+            s = int(system.intended_state[int(sol.policy[s])])
+            if system.tile_ids[s] in route:
                 break
-            route.append(nxt)
+            route.append(system.tile_ids[s])
         self.version += 1
         expected_time = float(system.expected_time(sol)[start_state])
         self.policy = Policy(self.version, abstraction.version, t_ns, self.tile, actions, values, route, self.lam,
-                             [float(v) for v in self.goal], success, expected_time, risky)
+                             [float(v) for v in self.goal], success, expected_time, risky, entry_actions)
         events.append({"event": "replanned", "version": self.version, "tile": self.tile,
                        "value": values[self.tile], "route": route, "iterations": int(sol.iterations),
                        "solve_time_s": float(sol.solve_time_s), "success_probability": success,
                        "expected_time_s": expected_time})
         return PlanOutput(self.policy, events)
 
+    def _note_exploration(self, abstraction: Abstraction, entered, events: list[dict]) -> None:
+        """Leaving ``self.tile`` for ``entered``: count a failed attempt when the policy's action there was
+        EXPLORABLE and led elsewhere; after :data:`EXPLORATION_ATTEMPTS` of them it is not planned again
+        (an uncertified facet the robot cannot take must not hold it in a cycle, §4.11)."""
+        if self.policy is None or self.tile not in self.policy.actions or self.tile not in abstraction.tiles:
+            return
+        facet, successor = self.policy.actions[self.tile]
+        if entered is None or entered not in abstraction.tiles:
+            return   # no pose in a tile (e.g. noise beyond the wall): nothing was tried
+        explorable = any(a.label == EXPLORABLE and (a.facet, a.successor) == (facet, successor)
+                         for a in abstraction.tiles[self.tile].observed_actions)
+        if not explorable or abstraction.facing_facet(self.tile, entered) == facet:
+            return   # not an exploration, or it crossed the intended facet (into any tile it faces)
+        key = (self.tile, int(facet))
+        self.exploration_attempts[key] = self.exploration_attempts.get(key, 0) + 1
+        events.append({"event": "exploration_failed", "tile": self.tile, "facet": int(facet),
+                       "intended": int(successor), "entered": entered, "attempts": self.exploration_attempts[key]})
+
+    @property
+    def failed_explorations(self) -> frozenset:
+        """``(tile, facet)`` EXPLORABLE actions no longer planned (docs/ARCHITECTURE.md §4.11)."""
+        return frozenset(k for k, n in self.exploration_attempts.items() if n >= EXPLORATION_ATTEMPTS)
+
+    def _solve(self, abstraction: Abstraction, goal_tile):
+        """The transition system of ``abstraction`` and its SSP solution."""
+        nodes, det, blind = to_transition_inputs(abstraction, self.failed_explorations)
+        system = ts.build_transition_system(nodes, det, blind, goal_tile, lam=self.lam, cost_model=self.cost_model,
+                                            failure_cost=self.failure_cost,
+                                            entry_states=any(b.entry_facet is not None for b in blind))
+        return system, system.solve()
+
     @staticmethod
     def route_points(abstraction: Abstraction, policy: Policy) -> np.ndarray:
         """Tile centres and facet midpoints along the nominal route, ``(k, n)``."""
         pts = []
-        for tid in policy.route:
+        facets = policy.route_facets()
+        for i, tid in enumerate(policy.route):
             info = abstraction.tiles.get(tid)
             if info is None:
                 break
             pts.append(info.box.center)
-            if tid in policy.actions:
-                pts.append(info.box.facet_center(policy.actions[tid][0]))
+            if i < len(facets) and facets[i] is not None:
+                pts.append(info.box.facet_center(facets[i]))
         return np.array(pts) if pts else np.zeros((0, abstraction.tiles[policy.start_tile].box.n))

@@ -101,9 +101,7 @@ class Identification(StepNode, Node):
         for step in self.joiner.ready():
             t0 = time.monotonic()
             stamp, observed = step.stamp, step.observed
-            pose = step.pose
-            if pose is not None and not self.scenario.workspace.contains(pose):
-                pose = None   # outside the workspace: the run ends at this step (simulator); nothing to learn
+            pose = step.pose   # one outside the workspace is the core's to handle (noise at a wall)
             with self.core_lock:
                 out = self.core.step(stamp, pose, step.previous)
                 build = self.core.take_build_request()

@@ -30,6 +30,14 @@ which is, with the target tile, a terminal of the SSP (zero cost after entry). E
 so the risk is priced, never silently dropped nor turned into "no policy". ``failure_cost``
 (default 1e4 s) should dominate any route time; a state whose value approaches it is one from
 which the planner expects to fail.
+
+Entry states (``entry_states=True``; beyond the paper, docs/ARCHITECTURE.md §4.8): a blind tile ``b``
+gets a state ``(b, j)`` per facet ``j`` it is entered through (by any action, or named by an
+entry-conditioned action of ``b``) besides its unknown-entry state ``(b, None)`` (a start or RECOVER
+inside the tile). An action into ``b`` through its facet ``j`` (the facet ``entry_facet_index(k)`` facing
+back across the mover's facet ``k``) leads to ``(b, j)``; a blind action's ``stuck`` outcome (its own
+tile) to ``(b, None)``. ``(b, j)`` takes the actions of ``b`` entered through ``j`` where given, else
+the unknown-entry ones. Observed tiles and the target keep one state.
 """
 
 from __future__ import annotations
@@ -45,6 +53,7 @@ import scipy.sparse.linalg as spla
 from scipy.spatial import cKDTree
 
 from blind_planner.errors import InvalidModelError, ShapeError
+from blind_planner.geometry.partition import entry_facet_index
 from blind_planner.planning.mdp import MDP, PROBABILITY_SUM_TOL, Choice
 from blind_planner.planning.ssp import SSPSolution, policy_evaluation, solve_ssp
 
@@ -88,7 +97,10 @@ class BlindAction:
     """Facet transition of a blind tile.
 
     ``time_cost`` T (s) bounds the intended transition; ``outcomes`` maps successor tile ids (or
-    :data:`FAILURE`) to probabilities summing to one, the intended tile included.
+    :data:`FAILURE`) to probabilities summing to one, the intended tile included. ``entry_facet``: the
+    facet of the tile this action's outcomes are conditioned on entering through (None: unknown entry,
+    the pooled outcomes); ``outcome_facets``: the facet of the tile through which each outcome tile is
+    reached (its entry state, with ``entry_states``; an outcome not listed enters unknown).
     """
 
     tile_id: Hashable
@@ -96,6 +108,8 @@ class BlindAction:
     intended_tile_id: Hashable
     time_cost: float
     outcomes: Mapping[Hashable, float] = field(default_factory=dict)
+    entry_facet: int | None = None
+    outcome_facets: Mapping[Hashable, int] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -114,6 +128,8 @@ class NominalSequence:
     stop_reason: str
     blind_tiles: tuple = ()
     """The blind tiles among v_1 .. v_K, in order."""
+    entries: tuple = ()
+    """The entry facet of the state of each of v_0 .. v_K (None: observed, or entry unknown)."""
 
     @property
     def ok(self) -> bool:
@@ -124,9 +140,13 @@ class NominalSequence:
 class TransitionSystem:
     """The MDP over tiles plus the maps between tiles, states and choices.
 
-    States: one per tile in input order, then ``failure_state`` (tile id :data:`FAILURE`).
-    MDP action labels are ``(tile_id, facet, intended successor tile id)``: a facet facing several
-    smaller neighbours may carry one action per neighbour, so (tile, facet) alone is not unique.
+    States: one per tile in input order, then the entry states ``(b, j)`` of the blind tiles (with
+    ``entry_states``), then ``failure_state`` (tile id :data:`FAILURE`). ``tile_ids`` (S,) is the tile
+    of each state, ``state_entry`` (S,) its entry facet (None: observed or unknown entry);
+    ``state_of[tile]`` is the tile's own (unknown-entry) state and ``entry_state_of[(tile, j)]`` its
+    entry states. MDP action labels are ``(tile_id, facet, intended successor tile id)``, unique per
+    state: a facet facing several smaller neighbours may carry one action per neighbour, so (tile,
+    facet) alone is not unique.
     Per choice: ``choice_tile``, ``choice_facet``, ``choice_label`` ("certified", "uncertain" or
     "blind"), ``intended_state`` (state index of tau(v_i, a)) and ``choice_time`` (s). ``d_obs`` (S,)
     in metres.
@@ -142,21 +162,31 @@ class TransitionSystem:
         d_obs: np.ndarray,
         choice_meta: Mapping[tuple, tuple[str, int, float]],
         params: dict,
+        state_entry: tuple | None = None,
     ):
         self.mdp: MDP = mdp
         self.goal_state: int = goal_state
         self.failure_state: int = failure_state
         self.tile_ids: tuple = tile_ids
-        self.state_of: dict = {t: i for i, t in enumerate(tile_ids)}
+        self.state_entry: tuple = tuple(state_entry) if state_entry is not None else (None,) * len(tile_ids)
+        self.state_of: dict = {}
+        self.entry_state_of: dict = {}
+        for i, (t, j) in enumerate(zip(tile_ids, self.state_entry)):
+            if j is None:
+                self.state_of.setdefault(t, i)
+            else:
+                self.entry_state_of[(t, j)] = i
         self.blind: np.ndarray = blind
         self.d_obs: np.ndarray = d_obs
         self.choice_tile: tuple = tuple(mdp.actions[k][0] for k in range(mdp.n_choices))
         self.choice_facet: tuple = tuple(mdp.actions[k][1] for k in range(mdp.n_choices))
-        self.choice_label: tuple = tuple(choice_meta[a][0] for a in mdp.actions)
-        self.intended_state: np.ndarray = np.array([choice_meta[a][1] for a in mdp.actions], dtype=np.int64)
+        # choice_meta is keyed by (state, label): an action of a blind tile recurs in its entry states
+        meta = [choice_meta[(int(s), a)] for s, a in zip(mdp.choice_state, mdp.actions)]
+        self.choice_label: tuple = tuple(m[0] for m in meta)
+        self.intended_state: np.ndarray = np.array([m[1] for m in meta], dtype=np.int64)
         #: (C,) s, the time a choice takes whatever its outcome: an observed action's edge weight, a blind
         #: action's T (the time cost: lambda, recovery_time and failure_cost are penalties, not time)
-        self.choice_time: np.ndarray = np.array([choice_meta[a][2] for a in mdp.actions], dtype=float)
+        self.choice_time: np.ndarray = np.array([m[2] for m in meta], dtype=float)
         self.params: dict = params
 
     @property
@@ -168,9 +198,11 @@ class TransitionSystem:
         """:func:`blind_planner.planning.ssp.solve_ssp` with the terminals of this system."""
         return solve_ssp(self.mdp, self.terminal_states, **kwargs)
 
-    def action_of(self, policy: SSPSolution | np.ndarray, tile_id: Hashable) -> tuple | None:
-        """Action label (tile_id, facet, intended successor tile id) chosen at ``tile_id``, or None."""
-        c = int(_policy_array(policy)[self.state_of[tile_id]])
+    def action_of(self, policy: SSPSolution | np.ndarray, tile_id: Hashable, entry: int | None = None) -> tuple | None:
+        """Action label (tile_id, facet, intended successor tile id) chosen at ``tile_id`` (entered
+        through facet ``entry``: its entry state; None: the tile's own state), or None."""
+        s = self.state_of[tile_id] if entry is None else self.entry_state_of[(tile_id, entry)]
+        c = int(_policy_array(policy)[s])
         return None if c < 0 else self.mdp.actions[c]
 
     def success_probability(self, policy: SSPSolution | np.ndarray) -> np.ndarray:
@@ -249,21 +281,24 @@ class TransitionSystem:
         return sorted(out, key=lambda r: (-r[2], r[0]))
 
     def nominal_blind_sequence(
-        self, policy: SSPSolution | np.ndarray, start_tile: Hashable, *, max_length: int | None = None
+        self, policy: SSPSolution | np.ndarray, start_tile: Hashable, *, max_length: int | None = None,
+        entry: int | None = None,
     ) -> NominalSequence:
         """Follow the policy's intended successors from ``start_tile`` (paper §IV-C).
 
         ``a_k = pi(v_k)``, ``v_{k+1} = tau(v_k, a_k)``, until the first observed tile (or the
-        target). ``start_tile`` is normally the last observed tile; a blind start is followed the
-        same way. ``max_length`` caps the number of steps (default: number of blind tiles + 1,
-        the longest cycle-free route); a revisited tile stops with ``"cycle"``.
+        target), through the entry states (a blind tile entered through facet ``j`` is in ``(b, j)``).
+        ``start_tile`` is normally the last observed tile; a blind start (entered through ``entry``, or
+        unknown) is followed the same way. ``max_length`` caps the number of steps (default: number of
+        blind tiles + 1, the longest cycle-free route); a revisited tile stops with ``"cycle"``.
         """
         pol = _policy_array(policy)
         if start_tile not in self.state_of or start_tile is FAILURE:
             raise InvalidModelError(f"start tile {start_tile!r} is not a tile of this transition system")
-        limit = int(self.blind.sum()) + 1 if max_length is None else int(max_length)
-        s = self.state_of[start_tile]
-        tiles, facets, choices, visited = [start_tile], [], [], {s}
+        limit = len({t for t, b in zip(self.tile_ids, self.blind) if b}) + 1 if max_length is None else int(max_length)
+        s = self.state_of[start_tile] if entry is None else self.entry_state_of[(start_tile, entry)]
+        tiles, facets, choices, visited = [start_tile], [], [], {start_tile}
+        entries = [self.state_entry[s]]
         reason = "goal" if s == self.goal_state else ""
         while not reason:
             c = int(pol[s])
@@ -274,20 +309,21 @@ class TransitionSystem:
                 reason = "max_length"
                 break
             nxt = int(self.intended_state[c])
-            if nxt in visited:
+            if self.tile_ids[nxt] in visited:
                 reason = "cycle"
                 break
             facets.append(self.choice_facet[c])
             choices.append(c)
             tiles.append(self.tile_ids[nxt])
+            entries.append(self.state_entry[nxt])
             if nxt == self.goal_state:
                 reason = "goal"
             elif not self.blind[nxt]:
                 reason = "observed"
-            visited.add(nxt)
+            visited.add(self.tile_ids[nxt])
             s = nxt
         crossed = tuple(t for t in tiles[1:] if self.blind[self.state_of[t]])
-        return NominalSequence(tuple(tiles), tuple(facets), tuple(choices), reason, crossed)
+        return NominalSequence(tuple(tiles), tuple(facets), tuple(choices), reason, crossed, tuple(entries))
 
 
 def _policy_array(policy: SSPSolution | np.ndarray) -> np.ndarray:
@@ -311,12 +347,15 @@ def build_transition_system(
     cost_model: str = "recovery",
     failure_cost: float = 1.0e4,
     recovery_time: float = 0.0,
+    entry_states: bool = False,
 ) -> TransitionSystem:
     """Build the stochastic transition system T = (V, A, P, c, v_0) as an MDP (paper §IV-B).
 
     ``lam`` is the paper's lambda (>= 0; s/m in the recovery model). ``cost_model`` "recovery"
     (default) or "paper" (see the module docstring); ``failure_cost`` (s) prices a boundary exit;
     ``recovery_time`` (s) is the fixed overhead of an unintended exit (recovery model only).
+    ``entry_states``: augment blind tiles by their entry facet (module docstring, docs/ARCHITECTURE.md §4.8);
+    False (the paper's one state per tile) rejects entry-conditioned actions.
     Raises :class:`InvalidModelError` / :class:`ShapeError` naming the tile and facet at fault.
     """
     if cost_model not in COST_MODELS:
@@ -346,23 +385,35 @@ def build_transition_system(
     blind = np.array([bool(t.blind) for t in tiles] + [False])
     if target_tile_id not in state_of:
         raise InvalidModelError(f"target tile {target_tile_id!r} is not among the tiles")
-    S = len(tiles) + 1
+    N = len(tiles)
+    deterministic_actions = list(deterministic_actions)
+    blind_actions = list(blind_actions)
+    entry_keys = _entry_keys(state_of, blind, target_tile_id, deterministic_actions, blind_actions) \
+        if entry_states else []
+    if not entry_states and any(a.entry_facet is not None for a in blind_actions):
+        raise InvalidModelError("entry-conditioned blind actions need entry_states=True")
+    E = len(entry_keys)
+    S = N + E + 1
     fail_state = S - 1
+    entry_state = {key: N + i for i, key in enumerate(entry_keys)}
 
     # d_obs: distance between tile centres to the nearest observed tile (0 for observed tiles)
-    d_obs = np.zeros(S)
+    d_obs = np.zeros(N + 1)
     observed = ~blind[:-1]
     if observed.any():
         d_obs[:-1][~observed] = cKDTree(centers[observed]).query(centers[~observed])[0]
     else:
         d_obs[:-1] = np.inf
+    if E:   # entry states: their tile's distance and blind flag
+        rows = np.array([state_of[t] for t, _ in entry_keys] + [N])
+        d_obs, blind = d_obs[np.r_[np.arange(N), rows]], blind[np.r_[np.arange(N), rows]]
 
     choices: list[Choice] = []
     meta: dict = {}
 
-    def key_of(tile_id, facet, successor):
+    def key_of(state, tile_id, facet, successor):
         k = (tile_id, facet, successor)
-        if k in meta:
+        if (state, k) in meta:
             raise InvalidModelError(f"tile {tile_id!r}, facet {facet!r}: more than one action to tile {successor!r}")
         return k
 
@@ -370,6 +421,13 @@ def build_transition_system(
         if tile_id not in state_of:
             raise InvalidModelError(f"{what}: unknown tile {tile_id!r}")
         return state_of[tile_id]
+
+    def enter(tile_id, facet, what):
+        """State of ``tile_id`` entered across the mover's ``facet`` (None: unknown entry)."""
+        st = tile_state(tile_id, what)
+        if not E or facet is None:
+            return st
+        return entry_state.get((tile_id, entry_facet_index(int(facet))), st)
 
     for a in deterministic_actions:
         where = f"tile {a.tile_id!r}, facet {a.facet!r}"
@@ -380,26 +438,33 @@ def build_transition_system(
             raise InvalidModelError(f"{where}: label {a.label!r} is not one of {DETERMINISTIC_LABELS}")
         if a.successor_tile_id is FAILURE:
             raise InvalidModelError(f"{where}: a deterministic action cannot lead to FAILURE")
-        j = tile_state(a.successor_tile_id, f"{where} successor")
+        j = enter(a.successor_tile_id, a.facet, f"{where} successor")
         cost = _nonneg(a.cost, f"{where}: cost")
-        k = key_of(a.tile_id, a.facet, a.successor_tile_id)
-        meta[k] = (a.label, j, cost)
+        k = key_of(s, a.tile_id, a.facet, a.successor_tile_id)
+        meta[(s, k)] = (a.label, j, cost)
         choices.append(Choice(s, k, [j], [1.0], cost))
 
-    for a in blind_actions:
-        where = f"tile {a.tile_id!r}, facet {a.facet!r}"
-        s = tile_state(a.tile_id, where)
+    def add_blind(s, a):
+        where = f"tile {a.tile_id!r}, facet {a.facet!r}" + ("" if a.entry_facet is None else
+                                                             f", entered through facet {a.entry_facet!r}")
         if not blind[s]:
             raise InvalidModelError(f"{where}: the tile is observed, its actions must be DeterministicAction")
         if a.intended_tile_id is FAILURE:
             raise InvalidModelError(f"{where}: the intended successor cannot be FAILURE")
-        intended = tile_state(a.intended_tile_id, f"{where} intended successor")
+        intended = enter(a.intended_tile_id, a.facet, f"{where} intended successor")
         if a.intended_tile_id not in a.outcomes:
             raise InvalidModelError(f"{where}: outcomes do not contain the intended tile {a.intended_tile_id!r}")
         T = _nonneg(a.time_cost, f"{where}: time_cost")
         succ, prob, cost = [], [], []
         for tid, p in a.outcomes.items():
-            j = fail_state if tid is FAILURE else tile_state(tid, f"{where} outcome")
+            if tid is FAILURE:
+                j = fail_state
+            elif tid == a.intended_tile_id:
+                j = intended
+            elif tid == a.tile_id:   # stuck: RECOVER inside the tile, entry unknown
+                j = tile_state(tid, f"{where} outcome")
+            else:
+                j = enter(tid, a.outcome_facets.get(tid), f"{where} outcome")
             p = float(p)
             if not math.isfinite(p) or p < 0:
                 raise InvalidModelError(f"{where}: probability of outcome {tid!r} is {p!r}")
@@ -420,9 +485,29 @@ def build_transition_system(
         total = sum(prob)
         if abs(total - 1.0) > PROBABILITY_SUM_TOL:
             raise InvalidModelError(f"{where}: outcome probabilities sum to {total!r}, must be 1")
-        k = key_of(a.tile_id, a.facet, a.intended_tile_id)
-        meta[k] = ("blind", intended, T)
+        k = key_of(s, a.tile_id, a.facet, a.intended_tile_id)
+        meta[(s, k)] = ("blind", intended, T)
         choices.append(Choice(s, k, succ, prob, cost))
+
+    # entry-conditioned versions replace the unknown-entry action in their entry state
+    conditioned = {(a.tile_id, a.entry_facet, a.facet, a.intended_tile_id) for a in blind_actions
+                   if a.entry_facet is not None}
+    entries_of: dict = {}
+    for t, j in entry_keys:
+        entries_of.setdefault(t, []).append(j)
+    for a in blind_actions:
+        if a.entry_facet is not None:
+            if a.tile_id == target_tile_id:
+                continue   # the target is terminal: its actions are never taken (its pooled ones neither)
+            if (a.tile_id, a.entry_facet) not in entry_state:
+                raise InvalidModelError(f"tile {a.tile_id!r}, facet {a.facet!r}: an action entered through facet "
+                                        f"{a.entry_facet!r} needs a blind tile that is not the target")
+            add_blind(entry_state[(a.tile_id, a.entry_facet)], a)
+            continue
+        add_blind(tile_state(a.tile_id, f"tile {a.tile_id!r}, facet {a.facet!r}"), a)
+        for j in entries_of.get(a.tile_id, ()):
+            if (a.tile_id, j, a.facet, a.intended_tile_id) not in conditioned:
+                add_blind(entry_state[(a.tile_id, j)], a)
 
     mdp = MDP.from_choices(S, choices)
     blind.setflags(write=False)
@@ -433,6 +518,34 @@ def build_transition_system(
         "failure_cost": failure_cost,
         "recovery_time": recovery_time,
     }
+    state_tiles = tuple(tile_ids) + tuple(t for t, _ in entry_keys) + (FAILURE,)
+    state_entry = (None,) * N + tuple(j for _, j in entry_keys) + (None,)
     return TransitionSystem(
-        mdp, state_of[target_tile_id], fail_state, tuple(tile_ids) + (FAILURE,), blind, d_obs, meta, params
+        mdp, state_of[target_tile_id], fail_state, state_tiles, blind, d_obs, meta, params, state_entry
     )
+
+
+def _entry_keys(state_of: dict, blind: np.ndarray, target, deterministic_actions, blind_actions) -> list[tuple]:
+    """The entry states ``(b, j)`` to create: every blind tile ``b`` (not the target) and facet ``j`` it is
+    entered through by some action, or that an entry-conditioned action of ``b`` names; in tile order."""
+    want = set()
+
+    def note(tile_id, facet):   # a mover crosses its ``facet`` into ``tile_id``
+        if tile_id is not FAILURE and tile_id in state_of and blind[state_of[tile_id]] and tile_id != target:
+            want.add((tile_id, entry_facet_index(int(facet))))
+
+    for a in deterministic_actions:
+        note(a.successor_tile_id, a.facet)
+    for a in blind_actions:
+        if a.entry_facet is not None:
+            j = a.entry_facet
+            if isinstance(j, bool) or not isinstance(j, (int, np.integer)) or j < 0:
+                raise InvalidModelError(f"tile {a.tile_id!r}, facet {a.facet!r}: entry_facet {j!r} "
+                                        "is not a facet index")
+            if a.tile_id in state_of and a.tile_id != target:
+                want.add((a.tile_id, int(j)))
+        note(a.intended_tile_id, a.facet)
+        for tid, k in a.outcome_facets.items():
+            if tid in a.outcomes and tid != a.tile_id:
+                note(tid, k)
+    return sorted(want, key=lambda tj: (state_of[tj[0]], tj[1]))

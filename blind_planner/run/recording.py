@@ -161,6 +161,11 @@ class TrajectoryWriter:
         self.rows_written = 0
         self.late = 0
 
+    @property
+    def last_written(self) -> int | None:
+        """Stamp of the last row written (None before the first): no input at or before it counts."""
+        return self._last_written
+
     def _accept(self, stamp: int) -> dict | None:
         if (self._last_written is not None and stamp <= self._last_written) or (
                 self._end is not None and stamp > self._end):

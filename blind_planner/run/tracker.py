@@ -8,7 +8,9 @@ views.jsonl as it goes, and assembles metrics.json. The ROS run's monitor
 both feed one, so both kinds of run report the same metrics and write the same files.
 
 Determinism: per-step data is keyed by its stamp and taken in stamp order per stream (repeats of
-a stamp, from the simulator's resend, are ignored); once the outcome is decided at stamp
+a stamp, from the simulator's resend, are ignored), also when a stream arrives out of order
+(:class:`StampOrder`: the monitor's two subscriptions of a record stream can start at different
+steps, docs/ARCHITECTURE.md §6 "Record streams out of order"); once the outcome is decided at stamp
 ``t_end`` nothing later than ``t_end`` enters the trajectory or the metrics, so a lockstep run's
 trajectory.csv and its step-derived metrics are a function of its scenario (wall-clock fields,
 message counts and the nodes' last status payloads are not).
@@ -44,6 +46,39 @@ LATENCY_FIELDS = ("periods", "p50_ms", "p99_ms", "max_ms", "skipped", "forced", 
 _INPUT_TOPIC = {"observation_gate": "ground_truth/pose", "quadrotor_sim": "cmd_vel"}
 
 
+class StampOrder:
+    """A per-step stream (gate ticks, controller states) handed on in stamp order, whatever its arrival order.
+
+    A sample waits until it is the stream's next step (the one after the last handed on; step 0
+    first) or its trajectory row has been written (``sealed``: an earlier sample can no longer
+    count); a stamp handed on or waiting already is a repeat and is refused.
+    """
+
+    def __init__(self, period_ns: int):
+        self.period_ns = int(period_ns)
+        self.last: int | None = None      #: the newest stamp handed on
+        self._waiting: dict[int, tuple] = {}
+
+    def add(self, stamp: int, item: tuple) -> bool:
+        """Queue ``item`` for ``stamp``; False (ignored) for a repeat or a stamp already passed."""
+        if (self.last is not None and stamp <= self.last) or stamp in self._waiting:
+            return False
+        self._waiting[stamp] = item
+        return True
+
+    def take(self, sealed: int | None = None, every: bool = False) -> list[tuple[int, tuple]]:
+        """The samples that may go on now (``every``: all that wait), in stamp order."""
+        out = []
+        while self._waiting:
+            stamp = min(self._waiting)
+            following = 0 if self.last is None else self.last + self.period_ns
+            if not (every or stamp <= following or (sealed is not None and stamp <= sealed)):
+                break
+            out.append((stamp, self._waiting.pop(stamp)))
+            self.last = stamp
+        return out
+
+
 class RunTracker:
     """ROS-free bookkeeping of one run: outcome, trajectory rows, events and metrics."""
 
@@ -75,10 +110,12 @@ class RunTracker:
         self.success_stamp: int | None = None
         self.sim_now: int | None = None
         self._ticks: dict[int, bool] = {}
-        self._last_tick: int | None = None
+        #: gate ticks and controller states, each taken in stamp order (repeats ignored)
+        self._tick_order = StampOrder(self.dt_ns)
+        self._ctrl_order = StampOrder(self.dt_ns)
+        self._newest_ctrl: tuple[int, Any, Any] | None = None   # (stamp, tile, mode) for the progress line
         self._last_observed: bool | None = None
         self._sight_lost_at: int | None = None
-        self._last_ctrl: int | None = None
         self._tile: Any = None
         self._mode: Any = None
         self._tile_blind: bool | None = None
@@ -168,28 +205,41 @@ class RunTracker:
         if inside and not self._in_blind_box:
             self.blind_box_entries += 1
         self._in_blind_box = inside
-        if self.ended:
-            return
-        if float(np.linalg.norm(x - self.target_at(stamp))) <= self.tolerance:
-            self.success_stamp = stamp
-            self.events.emit("target_reached", stamp, position=x.tolist())
-            self.end(RunResult.SUCCEEDED, stamp=stamp)
-        elif stamp >= self.max_ns:
-            limit = float(self.scenario["sim.max_sim_time"])
-            self.end(RunResult.TIMEOUT, f"sim time reached sim.max_sim_time = {limit:g} s", stamp)
+        if not self.ended:
+            if float(np.linalg.norm(x - self.target_at(stamp))) <= self.tolerance:
+                self.success_stamp = stamp
+                self.events.emit("target_reached", stamp, position=x.tolist())
+                self.end(RunResult.SUCCEEDED, stamp=stamp)
+            elif stamp >= self.max_ns:
+                limit = float(self.scenario["sim.max_sim_time"])
+                self.end(RunResult.TIMEOUT, f"sim time reached sim.max_sim_time = {limit:g} s", stamp)
+        self._take_in_order()   # a row written after the lag lets what waited for it go on
 
     def on_cmd(self, stamp: int, u: np.ndarray) -> None:
         """Command the simulator applied over [stamp, stamp + dt)."""
         if not self._beyond_end(stamp):
             self.trajectory.add(stamp, "u", np.asarray(u, dtype=float))
+            self._take_in_order()
+
+    def _take_in_order(self, every: bool = False) -> None:
+        """Hand on the gate ticks and controller states that may go on (:class:`StampOrder`)."""
+        sealed = self.trajectory.last_written
+        for stamp, item in self._tick_order.take(sealed, every):
+            if not self._beyond_end(stamp):
+                self._tick_in_order(stamp, *item)
+        for stamp, item in self._ctrl_order.take(sealed, every):
+            if not self._beyond_end(stamp):
+                self._controller_state_in_order(stamp, *item)
 
     def on_tick(self, stamp: int, observed: bool, dropped: bool = False) -> None:
-        """Gate tick: whether the pose of step ``stamp`` was measured."""
-        if self._beyond_end(stamp) or (self._last_tick is not None and stamp <= self._last_tick):
+        """Gate tick: whether the pose of step ``stamp`` was measured (events in stamp order)."""
+        if self._beyond_end(stamp) or not self._tick_order.add(stamp, (bool(observed), bool(dropped))):
             return
-        self._last_tick = stamp
         self._ticks[stamp] = bool(observed)
         self.trajectory.add(stamp, "observed", bool(observed))
+        self._take_in_order()
+
+    def _tick_in_order(self, stamp: int, observed: bool, dropped: bool) -> None:
         if not observed and self._last_observed is not False:
             self._sight_lost_at = stamp
             self.events.emit("sight_lost", stamp, dropped=bool(dropped))
@@ -199,11 +249,15 @@ class RunTracker:
         self._last_observed = bool(observed)
 
     def on_controller_state(self, stamp: int, tile: Any, mode: Any, tile_blind: bool | None) -> None:
-        """Controller's per-step state: tile entries (blind ones counted) and mode changes."""
-        if self._beyond_end(stamp) or (self._last_ctrl is not None and stamp <= self._last_ctrl):
+        """Controller's per-step state: tile entries (blind ones counted) and mode changes, in stamp order."""
+        if self._beyond_end(stamp) or not self._ctrl_order.add(stamp, (tile, mode, tile_blind)):
             return
-        self._last_ctrl = stamp
+        if self._newest_ctrl is None or stamp > self._newest_ctrl[0]:
+            self._newest_ctrl = (stamp, tile, mode)
         self.trajectory.add(stamp, "ctrl", (tile, mode))
+        self._take_in_order()
+
+    def _controller_state_in_order(self, stamp: int, tile: Any, mode: Any, tile_blind: bool | None) -> None:
         first = not self._have_ctrl
         self._have_ctrl = True
         if tile is not None and (first or tile != self._tile):
@@ -341,8 +395,9 @@ class RunTracker:
 
     def progress(self) -> dict:
         """Snapshot for the progress line."""
-        return {"sim_time_s": None if self.sim_now is None else self.sim_now / 1e9, "tile": self._tile,
-                "mode": self._mode, "blind": self._last_observed is False,
+        _, tile, mode = self._newest_ctrl or (None, self._tile, self._mode)
+        return {"sim_time_s": None if self.sim_now is None else self.sim_now / 1e9, "tile": tile,
+                "mode": mode, "blind": self._last_observed is False,
                 "deadline_misses": self.deadline_misses if self.real_time else None}
 
     def metrics(self, **extra: Any) -> dict:
@@ -406,6 +461,7 @@ class RunTracker:
         if self.result is None:
             self.end(RunResult.INTERRUPTED, "the run was stopped before it ended")
         self.trajectory.close()
+        self._take_in_order(every=True)   # what still waited for an earlier step that never came
         metrics = self.metrics(**extra)
         self.events.emit("run_end", self.end_stamp, result=metrics["result"], reason=metrics["failure_reason"])
         self.events.close()

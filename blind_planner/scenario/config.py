@@ -40,10 +40,18 @@ DEFAULTS: dict[str, Any] = {
     "goal_changes": [],
     "target_tolerance": 0.2,
     "partition": {"coarse_size": 4.0, "h_min": 1.0},
-    "exploration": {"C_u": 8.0, "beta_u": 0.4, "p_prior": 0.5},
+    # uncertified_facets (docs/ARCHITECTURE.md §4.11): explore (ours: a facet of an identified tile that
+    # the fit reaches but cannot certify is an uncertain transition, priced like an unvisited tile's) |
+    # exclude (the paper: an identified tile keeps its certified facets only).
+    "exploration": {"C_u": 8.0, "beta_u": 0.4, "p_prior": 0.5, "uncertified_facets": "explore"},
     "risk": {
         "lambda": 1.0,
         "estimator": "rollout",      # rollout (ours) | paper (volume ratio, eq. p_k)
+        # Blind-action outcomes (docs/ARCHITECTURE.md §4.7 "Entry-conditioned outcomes"): conditioned (ours;
+        # exit probabilities and time per entry facet, the SSP state of a blind tile records its entry) |
+        # pooled (one outcome per action, pooled over entries at every other facet: the behaviour before
+        # issue 14). Unset (null): conditioned, except pooled with estimator paper (the paper's method).
+        "entry_outcomes": None,
         "cost_model": "recovery",    # recovery (ours) | paper (eq. costUnobserved)
         "schedule": "robust",        # robust (ours) | paper (eq. openLoopcontroller)
         "n_samples": 10000,
@@ -126,6 +134,8 @@ MAX_GOAL_CHANGES = 63
 
 _ENUMS = {
     "risk.estimator": ("rollout", "paper"),
+    "exploration.uncertified_facets": ("explore", "exclude"),
+    "risk.entry_outcomes": ("conditioned", "pooled"),
     "risk.cost_model": ("recovery", "paper"),
     "risk.schedule": ("robust", "paper"),
     "risk.blind_time": ("mean", "quantile", "margin"),
@@ -312,6 +322,9 @@ def validate(raw: Any, source: str = "") -> dict:
             if not pred(v):
                 problems.append((p, f"{reason}, got {v!r}"))
 
+    rk = sc.get("risk")
+    if isinstance(rk, dict) and rk.get("entry_outcomes", "") is None:   # the documented default (DEFAULTS)
+        rk["entry_outcomes"] = "pooled" if rk.get("estimator") == "paper" else "conditioned"
     check(_POSITIVE, lambda v: _is_number(v) and v > 0, "must be a positive number")
     check(_NON_NEGATIVE, lambda v: _is_number(v) and v >= 0, "must be a non-negative number")
     check(_INTEGERS, lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0,

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from blind_planner.abstraction.document import Policy
 from blind_planner.files import write_text_atomic
 
 VIEWS_FILE = "views.jsonl"
@@ -46,8 +47,7 @@ def abstraction_view(doc: dict) -> dict:
 def policy_view(doc: dict) -> dict:
     """The views.jsonl line of a policy document (``Policy.to_dict()`` or its JSON)."""
     route = [int(r) for r in doc["route"]]
-    actions = doc.get("actions", {})
-    facets = [int(actions[str(r)][0]) if str(r) in actions else None for r in route[:-1]]
+    facets = Policy.from_dict(doc).route_facets()   # they follow the blind tiles' entry actions
     goal = doc.get("goal")
     return {"kind": POLICY, "stamp_ns": int(doc["stamp_ns"]), "version": int(doc["version"]),
             "abstraction_version": int(doc["abstraction_version"]), "start_tile": int(doc["start_tile"]),
