@@ -40,7 +40,7 @@ $(VENV)/.package-stamp: $(VENV)/.deps-stamp $(PKG_SOURCES)
 demo: venv
 	$(VENV)/bin/blind-planner compare --scenario config/case_study.yaml --lambdas 1 300 --out $(DEMO_OUT)
 	$(VENV)/bin/blind-planner plot $(DEMO_OUT) --out $(DEMO_OUT)/figure.png
-	$(VENV)/bin/blind-planner compare --scenario config/uphill.yaml --lambdas 1 300 --out $(UPHILL_OUT)
+	$(VENV)/bin/blind-planner compare --scenario config/uphill.yaml --lambdas 1 300 --in-process --out $(UPHILL_OUT)
 	$(VENV)/bin/blind-planner plot $(UPHILL_OUT) --out $(UPHILL_OUT)/figure.png
 
 lint: venv

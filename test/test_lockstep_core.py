@@ -215,6 +215,20 @@ def test_with_pose_in_tick_only_the_gates_pose_is_used_and_conflicts_are_counted
     assert [c[0] for c in j.take_conflicts()] == [0, P, 0] and j.take_conflicts() == []
 
 
+def test_a_resent_step_repeats_its_pose_and_that_is_no_conflict():
+    """A step waiting on a slow build is re-sent by the simulator every second (§3), and the gate forwards
+    its pose each time: the same pose many times over is one pose; different ones beyond the cap are
+    still a flood (seen in `make reliability`: 9 resends under load counted as a conflict)."""
+    j = StepJoiner(P, ("gate",), pose_in_tick=True)
+    for _ in range(3 * StepJoiner.MAX_TOPIC_POSES):
+        j.add_pose(0, [0.5, 3.0])
+    j.add_tick("gate", 0, tick(0, pose=[0.5, 3.0]))
+    assert [s.pose.tolist() for s in run(j)] == [[0.5, 3.0]] and j.pose_conflicts == 0
+    for i in range(StepJoiner.MAX_TOPIC_POSES + 1):
+        j.add_pose(P, [0.4, 2.9 + 0.01 * i])
+    assert j.pose_conflicts == 1
+
+
 def test_with_pose_in_tick_a_tick_without_pose_falls_back_to_the_topic():
     j = StepJoiner(P, ("gate",), pose_in_tick=True)
     j.add_tick("gate", 0, tick(0))

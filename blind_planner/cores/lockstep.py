@@ -178,9 +178,11 @@ class StepJoiner:
             return False
         if self.pose_in_tick:
             kept = self._topic_poses.setdefault(stamp_ns, [])
-            if len(kept) < self.MAX_TOPIC_POSES:
+            if any(_same_pose(k, x) for k in kept):
+                pass   # the same pose again: the gate forwarding a step the simulator re-sent (§3)
+            elif len(kept) < self.MAX_TOPIC_POSES:
                 kept.append(x)
-            else:   # a flood for one stamp: more than the gate ever sends
+            else:   # a flood of different poses for one stamp: more than the gate ever sends
                 self._note_conflict(stamp_ns, None, x)
         self._poses.put(stamp_ns, x)
         return True
