@@ -254,9 +254,13 @@ class ProcessGroup:
             time.sleep(0.02)
         return not self.alive()
 
-    def stop(self, int_grace_s: float = 3.0, term_grace_s: float = 2.0, kill_grace_s: float = 2.0
+    def stop(self, int_grace_s: float = 10.0, term_grace_s: float = 2.0, kill_grace_s: float = 2.0
              ) -> dict[str, int | None]:
-        """SIGINT every live process, then SIGTERM, then SIGKILL the stragglers; return the exit codes."""
+        """SIGINT every live process, then SIGTERM, then SIGKILL the stragglers; return the exit codes.
+
+        The SIGINT grace is long because a clean stop on a loaded machine can take seconds (DDS teardown,
+        a callback finishing): 3 s SIGKILLed a planner of a successful run once under `make reliability`'s
+        load. A process that exits sooner ends the wait sooner."""
         for sig, grace in ((signal.SIGINT, int_grace_s), (signal.SIGTERM, term_grace_s),
                            (signal.SIGKILL, kill_grace_s)):
             live = self.alive()
