@@ -51,6 +51,7 @@ def test_the_controller_commanded_every_period_and_the_run_reports_its_deadlines
     # the controller never stopped commanding: a controller that stops leaves every later step without
     # a fresh command (a deadline miss) and nothing on cmd_vel; load alone misses a few percent
     # (docs/PERFORMANCE.md "Real time"). The recorder's count is not one per step: cmd_vel is volatile,
-    # and samples published while its subscription matches, or after the run ends, are not recorded.
+    # samples published while its subscription matches or after the run ends are not recorded, and the
+    # answers to the simulator's re-sent step 0 (arming) add commands.
     assert m["deadline_misses"] <= steps // 2
-    assert steps // 2 <= m["messages_received"]["/cmd_vel"] <= steps + 5
+    assert m["messages_received"]["/cmd_vel"] >= steps // 2
