@@ -79,6 +79,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run on a Dask distributed cluster, e.g. tcp://host:8786 (instead of local processes)")
     _add_run_args(p)
 
+    # Declared by the tool (blind_planner/tools/calibration.py), which parses every argument after the
+    # command name; cli.py does not import tools (docs/ARCHITECTURE.md §0), so it runs it as a child process.
+    sub.add_parser("calibrate", add_help=False,
+                   help="calibration study of the blind-tile exit probabilities: seeded closed loops and "
+                        "true-dynamics replays -> traversals.csv, reliability.png, report.md (--help for options)")
+
     topics_cli.add_parser(sub)
     plot_cli.add_parser(sub)
     from blind_planner.run import bag_repair, replay  # neither imports rclpy here
@@ -247,11 +253,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``blind-planner``; returns the exit status."""
     parser = build_parser()
     try:
-        args = parser.parse_args(argv)
+        args, rest = parser.parse_known_args(argv)
+        if rest and args.command != "calibrate":   # calibrate's arguments are the tool's (cmd_calibrate)
+            parser.error(f"unrecognized arguments: {' '.join(rest)}")
     except SystemExit as exc:  # argparse: 2 on a usage error, 0 for --help
         return int(exc.code) if isinstance(exc.code, int) else EXIT_USAGE
+    args.tool_args = rest
     commands = {"validate": cmd_validate, "run": cmd_run, "compare": cmd_compare, "topics": _cmd_topics,
-                "plot": _cmd_plot, "sweep": cmd_sweep}
+                "plot": _cmd_plot, "sweep": cmd_sweep, "calibrate": cmd_calibrate}
     commands.update(replay=_cmd_replay, repair=_cmd_repair)
     try:
         return commands[args.command](args)
@@ -261,6 +270,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:  # before the orchestrator took over the signals, or in a tool
         print("interrupted", file=sys.stderr)
         return EXIT_FAILED
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    """``blind-planner calibrate``: ``python -m blind_planner.tools.calibration`` with the same arguments, in a
+    child process (cli.py imports no tools, docs/ARCHITECTURE.md §0); its exit status: 0 done, 2 bad
+    arguments (its message names the argument)."""
+    import subprocess
+
+    return subprocess.call([sys.executable, "-m", "blind_planner.tools.calibration", *args.tool_args])
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:

@@ -19,7 +19,6 @@ from blind_planner.blind.schedule import MAX_SCHEDULE_TIME_S, Leg, build_schedul
 from blind_planner.cores.blind_route import build_blind_schedule, nominal_blind_legs
 from blind_planner.cores.planner import PlannerCore, to_transition_inputs
 from blind_planner.errors import InvalidModelError, MessageError
-from blind_planner.models.affine import predicted_model_set
 from blind_planner.planning import transition_system as ts
 from blind_planner.run.in_process import run_closed_loop
 from blind_planner.scenario.config import Scenario, ScenarioError
@@ -84,7 +83,7 @@ def test_straight_through_entry_differs_from_pooled_and_matches_an_independent_m
     assert abs(p_cond - p_pool) > 4 * hw_pool
 
     box = b.partition.box(B1)
-    theta = predicted_model_set(b.nearest_identified(box.center)[1], box.center, b.L_df, b.L_g)
+    theta = b.blind_model_set(B1)   # the Theta the builder used (inflated, §4.7)
     sol = select_nominal_model(box, 1, theta, b.input_box, side_margin=b.side_margin, exit_margin=b.blind_exit_margin)
     # the builder's own numbers, recomputed from its inputs (the seed of entry 0)
     mine = ep.tile_entry_rollout_probabilities(box, 1, 0, sol, theta, s.dt, n_samples=n,
@@ -110,7 +109,7 @@ def test_entry_times_come_from_the_same_rollouts(conditioned):
     s, b, a = conditioned
     act = _action(a, B1, 1)
     box = b.partition.box(B1)
-    theta = predicted_model_set(b.nearest_identified(box.center)[1], box.center, b.L_df, b.L_g)
+    theta = b.blind_model_set(B1)   # the Theta the builder used (inflated, §4.7)
     sol = select_nominal_model(box, 1, theta, b.input_box, side_margin=b.side_margin, exit_margin=b.blind_exit_margin)
     for j in (0, 2, 3):
         r = ep.tile_entry_rollout_probabilities(box, 1, j, sol, theta, s.dt, n_samples=int(s["risk.n_samples"]),
@@ -138,7 +137,8 @@ def test_pooled_is_the_abstraction_and_policy_before_issue_14(conditioned, poole
     _, _, ac = conditioned
     s, _, ap = pooled
     keys = {"facet", "successor", "time_bound", "nominal", "vertex_inputs", "outcomes", "paper_outcomes",
-            "log_volume_ratio", "worst_case_time", "expected_time", "quantile_time"}
+            "log_volume_ratio", "worst_case_time", "expected_time", "quantile_time",
+            "played", "certified", "volume_inputs"}   # the played inputs' certificate (§4.7), both modes
     for tid in (B1, B2):
         for x, y in zip(ap.tiles[tid].blind_actions, ac.tiles[tid].blind_actions):
             assert x.entry_outcomes is None and set(x.to_dict()) == keys

@@ -7,7 +7,7 @@ import pytest
 from blind_planner.run.in_process import run_closed_loop
 from blind_planner.scenario.config import Scenario
 
-PAPER = ["risk.estimator=paper", "risk.cost_model=paper", "risk.schedule=paper",
+PAPER = ["risk.estimator=paper", "risk.cost_model=paper", "risk.schedule=paper", "risk.theta_inflation=none",
          "exploration.uncertified_facets=exclude"]
 
 

@@ -51,6 +51,7 @@ from blind_planner.geometry.boxes import Box
 from blind_planner.geometry.partition import Partition, entry_facet_index
 from blind_planner.models.affine import AffineModel, ModelSet, lipschitz_radii, predicted_model_set
 from blind_planner.models.identification import IdentificationError
+from blind_planner.models.prediction_error import PredictionError, cross_tile_prediction_error, inflated_model_set
 from blind_planner.reach import edge_weights
 from blind_planner.reach import facet as reachability
 from blind_planner.reach import predicted as predicted_reachability
@@ -126,6 +127,8 @@ class BlindFacetSolution:
     quantile_time: float = float("nan")     # s, their upper risk.time_quantile
     #: entry facet -> outcomes from that entry (risk.entry_outcomes conditioned; empty when pooled)
     entries: dict = field(default_factory=dict)
+    certified: ModelSet | None = None       # Theta_reach of the played inputs (``vertex_inputs``)
+    volume_inputs: np.ndarray | None = None  # the volume-maximising inputs, when the played ones differ
 
 
 @dataclass
@@ -205,6 +208,11 @@ class AbstractionBuilder:
         self.risk_seed = int(rk["seed"])
         self.blind_exit_margin = float(rk["blind_exit_margin"])
         self.robust_schedule = rk["schedule"] == "robust"
+        #: identified: blind tiles' Theta inflated by the identification error and the within-tile remainder
+        #: (docs/ARCHITECTURE.md §4.7 "Theta from identified models") | none: the paper's radii alone
+        self.inflate_theta = rk["theta_inflation"] == "identified"
+        #: the cross-tile prediction error of the identified models, measured at the last full build
+        self._prediction_error = PredictionError()
         #: nominal-model method of the blind facets (blind.nominal_model.METHODS; "alternating_reference"
         #: for the benchmark's baseline)
         self.blind_method = "alternating"
@@ -398,6 +406,9 @@ class AbstractionBuilder:
             infos[t].facet_labels = labels[t]
         stats.details["explorable_facets"] = explorable
         if solve_blind:
+            self._prediction_error = cross_tile_prediction_error(self.models, self.L_df, self.L_g, self.input_box) \
+                if self.inflate_theta else PredictionError()
+            stats.details["prediction_error"] = self._prediction_error.to_dict()
             for t in blind:
                 self._blind_tile(infos[t], stats)
         else:
@@ -528,23 +539,27 @@ class AbstractionBuilder:
                 continue
             ref_id, ref_model = near
             dist = float(np.linalg.norm(ref_model.x_ref - box.center))
+            theta = self.blind_model_set(info.tile_id, near)
             cached = self._blind_cache.get((info.tile_id, k))
             # Re-solve when the reference got materially closer (Theta's radii halved) or the
             # reference tile's model was re-identified. The cache holds per-facet results;
             # successor tiles are looked up afresh every build, so a neighbour split by a later
             # refinement is never referred to by a stale id.
             # (A reference refined away lives on, re-centred, in its children: still the same model.)
+            # (Theta's inflation, below, only grows a cached Theta's radii: re-solved when it grew by
+            # more than INFLATION_REFRESH of them, so a cached result is never certified for much less.)
             same_reference_model = cached is not None and self.models.get(cached[2], cached[3]) is cached[3]
-            if cached is not None and same_reference_model and dist > REFRESH_RATIO * cached[0] - REFRESH_TOL:
+            covered = cached is not None and _radii_cover(cached[4], theta)
+            closer = cached is not None and dist <= REFRESH_RATIO * cached[0] - REFRESH_TOL
+            if cached is not None and same_reference_model and covered and not closer:
                 solved = cached[1]
                 stats.blind_cached += 1
             else:
-                theta = predicted_model_set(ref_model, box.center, self.L_df, self.L_g)
                 solved = self._solve_blind_facet(info.tile_id, box, k, theta)
                 if solved is not None and entries:
                     solved = dataclasses.replace(solved, entries=self._solve_blind_entries(
                         info.tile_id, box, k, theta, [j for j in entries if j != k], solved))
-                self._blind_cache[(info.tile_id, k)] = (dist, solved, ref_id, ref_model)
+                self._blind_cache[(info.tile_id, k)] = (dist, solved, ref_id, ref_model, theta)
                 stats.blind_solved += 1
             if solved is None:
                 labels.append(EXCLUDED)
@@ -562,7 +577,9 @@ class AbstractionBuilder:
                 entry_T = {j: e.time_bound for j, e in solved.entries.items()}
             info.blind_actions.append(BlindAction(k, intended, solved.time_bound, solved.model, solved.vertex_inputs,
                                                   outcomes, paper, solved.log_volume_ratio, solved.worst_case_time,
-                                                  solved.expected_time, solved.quantile_time, entry_out, entry_T))
+                                                  solved.expected_time, solved.quantile_time, entry_out, entry_T,
+                                                  played=True, certified=solved.certified,
+                                                  volume_inputs=solved.volume_inputs))
         info.facet_labels = labels
 
     @staticmethod
@@ -620,7 +637,7 @@ class AbstractionBuilder:
             sol = SimpleNamespace(admissible=True, model=solved.model, vertex_inputs=solved.vertex_inputs)
             rolls = exit_probability.tile_entries_rollout_probabilities(
                 box, k, todo, sol, theta, self.dt, n_samples=self.n_samples,
-                seeds=[blind_entry_seed(self.risk_seed, tile_id, k, j) for j in todo], robust=self.robust_schedule,
+                seeds=[blind_entry_seed(self.risk_seed, tile_id, k, j) for j in todo], robust=False,
                 input_box=self.input_box)
             for j, roll in rolls.items():
                 t_mean, t_q = roll.mean_exit_time, roll.exit_time_quantile(q)
@@ -645,19 +662,20 @@ class AbstractionBuilder:
                                    side_margin=self.side_margin, exit_margin=self.blind_exit_margin)
         if not sol.admissible:
             return None
-        T_worst = worst_case_exit_time(box, k, sol)
+        played = self._played(box, k, theta, sol)
+        T_worst = worst_case_exit_time(box, k, played)
         if not np.isfinite(T_worst):
             return None
         rule, q = self._blind_time_rule()
         seed = blind_facet_seed(self.risk_seed, tile_id, k)
-        paper = exit_probability.paper_exit_probabilities(box, sol.vertex_inputs, theta, n_samples=self.n_samples,
+        paper = exit_probability.paper_exit_probabilities(box, played.vertex_inputs, theta, n_samples=self.n_samples,
                                                           seed=seed)
         roll = None
         if self.estimator != "paper" or rule != "margin":
             # One set of rollouts of the schedule the controller plays gives the probabilities and the times.
-            roll = exit_probability.tile_rollout_probabilities(box, k, sol, theta, self.dt,
+            roll = exit_probability.tile_rollout_probabilities(box, k, played, theta, self.dt,
                                                                n_samples=self.n_samples, seed=seed,
-                                                               robust=self.robust_schedule, input_box=self.input_box)
+                                                               robust=False, input_box=self.input_box)
         if self.estimator == "paper":
             p_facets, stuck = paper.p, 0.0
         else:
@@ -667,9 +685,49 @@ class AbstractionBuilder:
         T = {"margin": T_worst, "mean": t_mean, "quantile": t_q}[rule]
         if not np.isfinite(T):   # no rollout sample leaves the tile: the action cannot be timed
             return None
-        return BlindFacetSolution(float(T), sol.model, sol.vertex_inputs, np.asarray(p_facets, dtype=float),
-                                  float(stuck), np.asarray(paper.p, dtype=float), float(sol.log_volume_ratio),
-                                  float(T_worst), float(t_mean), float(t_q))
+        volume_inputs = None if played is sol else sol.vertex_inputs
+        return BlindFacetSolution(float(T), sol.model, played.vertex_inputs, np.asarray(p_facets, dtype=float),
+                                  float(stuck), np.asarray(paper.p, dtype=float), float(played.log_volume_ratio),
+                                  float(T_worst), float(t_mean), float(t_q), certified=played.certified,
+                                  volume_inputs=volume_inputs)
+
+    def _played(self, box: Box, k: int, theta: ModelSet, sol):
+        """The inputs the controller plays for this action and their certificate (docs/ARCHITECTURE.md
+        §4.7 "Certify what is played"): the robust schedule's inputs (``risk.schedule: robust``) with the
+        largest Theta_reach they certify (:func:`~blind_planner.blind.nominal_model.certify_inputs`), else
+        the volume-maximising ``sol`` itself (paper schedule, no robust inputs, or robust inputs that
+        certify nothing). The nominal model stays ``sol.model`` (it times the schedule's tile switches)."""
+        from blind_planner.blind.nominal_model import certify_inputs
+        from blind_planner.blind.schedule import robust_vertex_inputs
+
+        if not self.robust_schedule:
+            return sol
+        U, _ = robust_vertex_inputs(box, k, sol.model, self.input_box)
+        if U is None:
+            return sol
+        cert = certify_inputs(box, k, theta, self.input_box, U, self.side_margin, self.blind_exit_margin)
+        if not cert.admissible:
+            return sol
+        return dataclasses.replace(cert, model=sol.model)
+
+    def blind_model_set(self, tile_id: int, near: tuple[int, AffineModel] | None = None) -> ModelSet | None:
+        """Theta of blind tile ``tile_id`` (docs/ARCHITECTURE.md §4.7): the nearest identified tile's model
+        re-centred with the paper's Lipschitz radii (eq. dynamicsBounds), inflated with
+        ``risk.theta_inflation: identified`` by the cross-tile prediction error of the last full build, the
+        reference's noisy-fit error bound and the tile's within-tile remainder
+        (:func:`~blind_planner.models.prediction_error.inflated_model_set`). None without an identified tile."""
+        box = self.partition.box(tile_id)
+        near = self.nearest_identified(box.center) if near is None else near
+        if near is None:
+            return None
+        ref_id, ref_model = near
+        theta = predicted_model_set(ref_model, box.center, self.L_df, self.L_g)
+        if not self.inflate_theta:
+            return theta
+        err = self.errors.get(ref_id)
+        fit_radii = err.radii() if err is not None else (0.0, 0.0)
+        distance = float(np.linalg.norm(ref_model.x_ref - box.center))
+        return inflated_model_set(theta, box, distance, self._prediction_error, self.L_df, self.L_g, fit_radii)
 
     def _blind_time_rule(self) -> tuple[str, float]:
         """``(risk.blind_time, risk.time_quantile)``: which time is a blind action's cost T (§4.7)."""
@@ -694,6 +752,20 @@ class AbstractionBuilder:
             out[tile_id] = out.get(tile_id, 0.0) + float(stuck)
         total = sum(out.values())
         return {d: v / total for d, v in out.items()} if total > 0 else {FAILURE: 1.0}
+
+
+#: A cached blind result stays while the new Theta's radii exceed its own by at most this fraction (plus
+#: INFLATION_REFRESH_TOL m/s): the cross-tile prediction error changes with every identified tile.
+INFLATION_REFRESH = 0.1
+INFLATION_REFRESH_TOL = 1e-3
+
+
+def _radii_cover(cached: ModelSet | None, theta: ModelSet) -> bool:
+    """True when ``theta``'s radii exceed the ``cached`` Theta's by at most INFLATION_REFRESH."""
+    if cached is None:
+        return False
+    return all(new <= old * (1 + INFLATION_REFRESH) + INFLATION_REFRESH_TOL
+               for old, new in ((cached.eps_A, theta.eps_A), (cached.eps_B, theta.eps_B), (cached.eps_c, theta.eps_c)))
 
 
 def exit_probability_spread() -> float:

@@ -20,7 +20,7 @@ import numpy as np
 
 from blind_planner.errors import MessageError
 from blind_planner.geometry.boxes import Box
-from blind_planner.models.affine import AffineModel
+from blind_planner.models.affine import AffineModel, ModelSet
 
 FAILURE = "failure"
 
@@ -80,6 +80,14 @@ class BlindAction:
     #: entry not listed (the exit facet itself, or one no rollout sample left from) uses ``outcomes``.
     entry_outcomes: dict | None = None
     entry_time_bounds: dict | None = None
+    #: True: ``vertex_inputs`` are the inputs the controller plays, chosen and certified by the builder
+    #: (docs/ARCHITECTURE.md §4.7 "Certify what is played"); False (older documents): the controller
+    #: re-chooses them as ``risk.schedule`` says
+    played: bool = False
+    #: Theta_reach of the played inputs (the set ``log_volume_ratio`` and ``worst_case_time`` describe)
+    certified: ModelSet | None = None
+    #: the volume-maximising inputs of paper eq. bigOptimization when the played ones differ (for comparison)
+    volume_inputs: np.ndarray | None = None
 
     def to_dict(self) -> dict:
         def enc(o: dict | None):
@@ -91,6 +99,10 @@ class BlindAction:
              "worst_case_time": _finite_or_none(self.worst_case_time),
              "expected_time": _finite_or_none(self.expected_time),
              "quantile_time": _finite_or_none(self.quantile_time)}
+        if self.played:
+            d["played"] = True
+            d["certified"] = None if self.certified is None else self.certified.to_dict()
+            d["volume_inputs"] = None if self.volume_inputs is None else np.asarray(self.volume_inputs).tolist()
         if self.entry_outcomes is not None:   # absent when pooled: the document is the one before issue 14
             d["entry_outcomes"] = {str(j): enc(o) for j, o in sorted(self.entry_outcomes.items())}
             d["entry_time_bounds"] = {str(j): float(t) for j, t in sorted((self.entry_time_bounds or {}).items())}
@@ -108,8 +120,16 @@ class BlindAction:
                      AffineModel.from_dict(d["nominal"]), np.asarray(d["vertex_inputs"], dtype=float),
                      dec(d["outcomes"]), dec(d.get("paper_outcomes")), float(d.get("log_volume_ratio", 0.0)),
                      time("worst_case_time"), time("expected_time"), time("quantile_time"))
+        if d.get("played"):
+            action.played = True
+            action.certified = None if d.get("certified") is None else ModelSet.from_dict(d["certified"])
+            vi = d.get("volume_inputs")
+            action.volume_inputs = None if vi is None else np.asarray(vi, dtype=float)
+            if action.volume_inputs is not None and action.volume_inputs.shape != action.vertex_inputs.shape:
+                raise ValueError(f"volume_inputs: expected shape {action.vertex_inputs.shape} (as vertex_inputs), "
+                                 f"got {action.volume_inputs.shape}")
         if d.get("entry_outcomes") is not None:
-            n_facets = 2 * int(round(np.log2(max(1, action.vertex_inputs.shape[0]))))
+            n_facets = 2 * action.nominal.n   # the state dimension of the nominal model
             eo = {_facet_key(j, n_facets, action.facet): dec(o) for j, o in d["entry_outcomes"].items()}
             et = {_facet_key(j, n_facets, action.facet): float(t) for j, t in d.get("entry_time_bounds", {}).items()}
             if set(eo) != set(et) or any(o is None or not o for o in eo.values()):

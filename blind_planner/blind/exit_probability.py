@@ -667,20 +667,24 @@ def tile_entries_rollout_probabilities(
             samples.append(sample_model_set(theta, per, np.random.default_rng(int(sd))))
             entries.append(x0)
     results = rollout_first_exit_entries(box, schedules, samples, theta.center.x_ref, entries, substeps)
-    out = {}
-    for j, first, count, per in groups:
-        counts = np.zeros(2 * box.n)
-        n_stuck, total, exit_times = 0.0, 0, []
-        for (labels, times, _), schedule in zip(results[first:first + count], schedules[first:first + count]):
-            counts += np.rint(np.array([np.sum(labels == k) for k in range(2 * box.n)]) / per * per)
-            n_stuck += float(np.mean(labels < 0)) * per
-            total += per
-            exit_times.append(times[labels >= 0] - schedule.t0)
-        raw = counts / total
-        out[j] = ExitProbabilities(raw.copy(), wilson_halfwidth(counts, total), raw, total, float(n_stuck / total),
-                                   "rollout_robust" if robust else "rollout", False,
-                                   np.sort(np.concatenate(exit_times)))
-    return out
+    method = "rollout_robust" if robust else "rollout"
+    return {j: _pooled(box.n, results[first:first + count], schedules[first:first + count], per, method)
+            for j, first, count, per in groups}
+
+
+def _pooled(n: int, results, schedules, per: int, method: str) -> ExitProbabilities:
+    """Counts of batched rollouts (:func:`rollout_first_exit_entries`, ``per`` samples per entry) pooled over
+    their entries: first-exit facets, stuck mass and first-exit times measured from each schedule's t0."""
+    counts = np.zeros(2 * n)
+    n_stuck, total, exit_times = 0.0, 0, []
+    for (labels, times, _), schedule in zip(results, schedules):
+        counts += np.rint(np.array([np.sum(labels == k) for k in range(2 * n)]) / per * per)
+        n_stuck += float(np.mean(labels < 0)) * per   # as the per-entry path accumulates it
+        total += per
+        exit_times.append(times[labels >= 0] - schedule.t0)
+    raw = counts / total
+    return ExitProbabilities(raw.copy(), wilson_halfwidth(counts, total), raw, total, float(n_stuck / total),
+                             method, False, np.sort(np.concatenate(exit_times)))
 
 
 def tile_rollout_probabilities(
@@ -718,28 +722,23 @@ def tile_rollout_probabilities(
     rng = np.random.default_rng(seed)
     seeds = rng.integers(0, 2**63 - 1, size=len(entries))
     per = max(1, n_samples // len(entries))
-    counts = np.zeros(2 * box.n)
-    n_stuck, total = 0.0, 0
     # The robust inputs depend on the leg only: chosen once, not once per entry (same schedules).
     legs = robust_legs([leg], input_box) if robust else [leg]
     schedules = [build_schedule(entry, legs, dt, max_time) for entry in entries]
-    exit_times = []   # per entry: first-exit times from the entry (the schedule's t0) of the samples that leave
     if batched and remainder <= 0:
         samples = [sample_model_set(theta, per, np.random.default_rng(int(s))) for s in seeds]
         results = rollout_first_exit_entries(box, schedules, samples, theta.center.x_ref, entries, substeps)
-        for (labels, times, _), schedule in zip(results, schedules):
-            counts += np.rint(np.array([np.sum(labels == k) for k in range(2 * box.n)]) / per * per)
-            n_stuck += float(np.mean(labels < 0)) * per   # as the per-entry path accumulates it
-            total += per
-            exit_times.append(times[labels >= 0] - schedule.t0)
-    else:
-        for entry, s, schedule in zip(entries, seeds, schedules):
-            r = rollout_exit_probabilities(box, schedule, theta, entry, per, int(s), substeps=substeps,
-                                           remainder=remainder)
-            counts += np.rint(r.raw * per)
-            n_stuck += r.stuck * per
-            total += per
-            exit_times.append(r.exit_times)
+        return _pooled(box.n, results, schedules, per, "rollout_robust" if robust else "rollout")
+    counts = np.zeros(2 * box.n)
+    n_stuck, total = 0.0, 0
+    exit_times = []   # per entry: first-exit times from the entry (the schedule's t0) of the samples that leave
+    for entry, s, schedule in zip(entries, seeds, schedules):
+        r = rollout_exit_probabilities(box, schedule, theta, entry, per, int(s), substeps=substeps,
+                                       remainder=remainder)
+        counts += np.rint(r.raw * per)
+        n_stuck += r.stuck * per
+        total += per
+        exit_times.append(r.exit_times)
     raw = counts / total
     return ExitProbabilities(raw.copy(), wilson_halfwidth(counts, total), raw, total, float(n_stuck / total),
                              "rollout_robust" if robust else "rollout", False, np.sort(np.concatenate(exit_times)))

@@ -1232,6 +1232,63 @@ def select_nominal_model(
                            time.perf_counter() - t0, msg, k, certified, s_min, details)
 
 
+def certify_inputs(
+    box: Box,
+    exit_facet: int,
+    theta: ModelSet,
+    input_box: Box,
+    vertex_inputs,
+    side_margin: float = 0.05,
+    exit_margin: float = 0.1,
+) -> NominalSolution:
+    """The certificate of *given* vertex inputs: the largest Theta_reach they reach the facet for
+    (docs/ARCHITECTURE.md §4.7 "Certify what is played").
+
+    Step C of the alternating method with ``u`` fixed (paper eq. bigOptimization in ``(C, rho)``
+    only: concave, solved exactly), verified in numpy against the exact rows; the C = 0 common-rho
+    point (:meth:`_Problem.start_rho`) is the fallback. ``admissible`` is False when no ball with
+    ``rho > 0`` about any shifted centre is certified by these inputs (the inputs certify nothing),
+    or when an input leaves ``input_box``. Used for the robust schedule, whose inputs replace the
+    volume-maximising ones: the published label, Theta_reach, T and paper probabilities must describe
+    what is played.
+    """
+    t0 = time.perf_counter()
+    k = _check_facet(box, exit_facet)
+    p = _Problem(box, k, theta, input_box, side_margin, exit_margin)
+    U = _check_inputs(box, theta.center.m, vertex_inputs)
+    zeros = (np.zeros((p.n, p.n)), np.zeros((p.n, p.m)), np.zeros(p.n))
+
+    def _no(msg: str) -> NominalSolution:
+        return NominalSolution(False, None, None, np.zeros(3), float("-inf"), "certify", time.perf_counter() - t0,
+                               msg, k)
+
+    if np.any(U < p.u_lo - _VERIFY_TOL) or np.any(U > p.u_hi + _VERIFY_TOL):
+        return _no("vertex inputs outside the input box")
+    candidates = []
+    if np.any(p.active):
+        res = _CompiledSolver(p).step_c(U)
+        if res is not None:
+            candidates.append(res)
+        candidates.append((*zeros, p.start_rho(U)))
+    else:
+        candidates.append((*zeros, np.ones(3)))
+    best = None
+    for CA, CB, Cc, rho in candidates:
+        rho = p.repair(CA, CB, Cc, rho)
+        if p.violation(CA, CB, Cc, rho, U) > _VERIFY_TOL:
+            continue
+        obj = p.objective(rho)
+        if np.isfinite(obj) and (best is None or obj > best[0]):
+            best = (obj, CA, CB, Cc, rho)
+    if best is None:
+        return _no("the inputs certify no model set with rho > 0 (the vertex conditions fail for every centre)")
+    obj, CA, CB, Cc, rho = best
+    c = theta.center
+    model = AffineModel(c.A + CA, c.B + CB, c.c + Cc, c.x_ref)
+    return NominalSolution(True, model, U.copy(), rho, float(obj), "certify", time.perf_counter() - t0,
+                           "step C for the given inputs", k, ModelSet(model, *(float(r) for r in rho * p.eps)))
+
+
 def exit_time_bound(box: Box, exit_facet: int, model: AffineModel, vertex_inputs, radii=(0.0, 0.0, 0.0)) -> float:
     """Upper bound ``(beta - alpha) / c1`` (s) on the time to leave through ``exit_facet`` (§III-C).
 

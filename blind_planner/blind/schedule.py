@@ -66,7 +66,9 @@ ROBUST_GAIN_BISECTIONS = 12
 class Leg:
     """One blind tile of the nominal route: its box, intended exit facet, nominal model and vertex
     inputs ``(2^n, m)``. ``tile_id`` is any JSON-friendly identifier (defaults to the leg index);
-    ``input_box`` (the input set U) is only used by robust schedules."""
+    ``input_box`` (the input set U) is only used by robust schedules; ``fixed``: the inputs are the
+    ones to play, already chosen (and certified) by the abstraction builder, so robust schedules keep
+    them (docs/ARCHITECTURE.md §4.7 "Certify what is played")."""
 
     box: Box
     exit_facet: int
@@ -74,6 +76,7 @@ class Leg:
     vertex_inputs: np.ndarray
     tile_id: object = None
     input_box: Box | None = None
+    fixed: bool = False
 
     def __post_init__(self) -> None:
         U = np.asarray(self.vertex_inputs, dtype=float)
@@ -498,12 +501,16 @@ def robust_vertex_inputs(
 
 
 def robust_legs(legs: list[Leg], input_box: Box | None = None, **options) -> list[Leg]:
-    """Legs with :func:`robust_vertex_inputs` where they exist (else the leg's own inputs).
+    """Legs with :func:`robust_vertex_inputs` where they exist (else the leg's own inputs); a
+    ``fixed`` leg keeps its inputs.
 
     Input set per leg: ``input_box``, else ``leg.input_box``, else the bounding box of the leg's
     vertex inputs (a subset of any box U containing them, so the inputs stay admissible)."""
     out = []
     for leg in legs:
+        if leg.fixed:
+            out.append(leg)
+            continue
         bounds = input_box if input_box is not None else leg.input_box
         if bounds is None:
             bounds = np.stack([leg.vertex_inputs.min(axis=0), leg.vertex_inputs.max(axis=0)], axis=1)

@@ -104,7 +104,7 @@ def nominal_blind_legs(entry_state, abstraction: Abstraction, policy: Policy, la
         if not match:
             return [], None
         a = match[0]
-        legs.append(Leg(info.box, facet, a.nominal, a.vertex_inputs, tile_id=tile))
+        legs.append(Leg(info.box, facet, a.nominal, a.vertex_inputs, tile_id=tile, fixed=a.played))
         tile, entry = successor, entry_facet_index(facet)
     if tile is None or abstraction.tiles[tile].blind:
         return [], None

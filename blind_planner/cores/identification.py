@@ -23,6 +23,16 @@ a prior (drift cancelled from the first step); if the robot still leaves the til
 is paused (its samples kept) and resumed when the robot re-enters the tile, and the new tile gets
 its own.
 
+Holding the robot in the tile (``identification.hold_in_tile``, issue 11): at the edge of the control
+authority the robot enters a tile at a corner and the first probe carried it back out, at every visit;
+each one-step visit adds one record and no sample (a sample needs two poses one period apart), so the
+identification never became ready and the run cycled to its time limit. An identifier with a prior now
+postpones an excitation offset that its control model predicts would leave the tile while the centring
+input gains ground (:class:`~blind_planner.models.identification.OnlineIdentifier`, ``hold_margin``), and a
+tile left :data:`UNHELD_PASSES` times without its identifier gaining a sample is identified from its prior:
+the nearest identified model, re-centred, with the Lipschitz radii as its error bound, so the certificates
+hold for every model the prior can stand for and the controller has a reach law there.
+
 Noisy poses (``identification.noise_model: auto``, docs/ARCHITECTURE.md §4.3): once an identifier
 finds the poses noisy (event ``noise_detected``) every later one starts with the noise-aware position
 fit, with the previous fit's noise estimate to weigh its prior; a fit is accepted when its confidence
@@ -50,6 +60,7 @@ from blind_planner.abstraction.document import Abstraction
 from blind_planner.cores.dead_reckoning import DropoutTracker
 from blind_planner.models.affine import AffineModel, lipschitz_radii
 from blind_planner.models.identification import IdentificationError, OnlineIdentifier
+from blind_planner.reach.facet import tile_remainder
 from blind_planner.scenario.config import Scenario
 from blind_planner.scenario.goals import GoalSchedule, ScheduledGoal
 
@@ -69,6 +80,13 @@ BOOTSTRAP_HANDING_OVER = ("handover", "return")
 #: would cost seconds per metre; the bootstrap then hands over where the robot is.
 RETURN_WINDOW_S = 0.5
 RETURN_MIN_SPEED = 0.25
+#: ``identification.hold_in_tile``: after this many passes through a tile that each left it before its
+#: identifier gained a sample (the robot was in the tile for one step: entered and carried out within a
+#: period, over and over), the tile cannot be held for identification and is identified from its prior
+#: instead (the nearest identified model, re-centred, with the Lipschitz radii as its error bound;
+#: :meth:`IdentificationCore._identify_from_prior`). More than one, as
+#: ``cores.planner.EXPLORATION_ATTEMPTS``: one pass can be a corner clipped on the way elsewhere.
+UNHELD_PASSES = 2
 
 
 @dataclass
@@ -141,6 +159,14 @@ class IdentificationCore:
         self.pending_goal: np.ndarray | None = None   # due while there was no pose: applied at the next one
         #: identifiers (with a prior) of tiles left before their fit was ready, resumed on re-entry
         self.paused: dict[int, OnlineIdentifier] = {}
+        #: identification.hold_in_tile: excitation that would carry the robot out of its tile waits
+        #: (models.identification.DEFAULT_MAX_HOLD_S), and a tile left UNHELD_PASSES times without a new
+        #: sample is identified from its prior (docs/ARCHITECTURE.md §4.3)
+        self.hold_in_tile = bool(ip["hold_in_tile"])
+        #: tile -> samples of its identifier when the robot last entered it (the current pass)
+        self._pass_samples: dict[int, int] = {}
+        #: tile -> passes that left it without a new sample
+        self.unheld_passes: dict[int, int] = {}
 
     def take_build_request(self) -> bool:
         """Deferred build: True (once) when a rebuild was requested since the last call."""
@@ -184,13 +210,62 @@ class IdentificationCore:
                                            noise_std_hint=self.noise_std,
                                            prior_radii=radii,
                                            max_velocity_error=self.max_velocity_error,
-                                           max_noisy_steps=self.max_noisy_steps)
+                                           max_noisy_steps=self.max_noisy_steps,
+                                           hold_margin=self._hold_margin(box) if self.hold_in_tile else None)
         self.identifier_tile = tile
         self._return_best, self._returning = None, None
         handed, self._handover_records = self._handover_records, None
         if handed is not None and handed[0] == tile:
             for t, x, u in handed[1]:     # the bootstrap's last samples, all in this tile
                 self.identifier.add(t, x, u)
+
+    def _hold_margin(self, box) -> float:
+        """How far inside its tile an excitation must keep the predicted next state (m): one period of the
+        within-tile remainder (the model's worst error there, docs/ARCHITECTURE.md §9.3), at most a quarter of
+        the tile's shortest side (the controller's invariance margin, ``cores.controller``)."""
+        rem = float(tile_remainder(box.lo[None], box.hi[None], box.center[None], self.s.input_box,
+                                   self.builder.L_df, self.builder.L_g)[0])
+        return min(self.dt * rem, 0.25 * float(np.min(box.size)))
+
+    def _samples_of(self, ident: OnlineIdentifier) -> int:
+        """Usable samples (pose pairs one period apart) the identifier holds."""
+        return int(ident.samples()[0].shape[0])
+
+    def _note_pass(self, tile: int, ident: OnlineIdentifier, events: list) -> bool:
+        """The robot left ``tile`` with its identifier unfinished: count the pass when it gained no sample;
+        True when the tile is now identified from its prior (after :data:`UNHELD_PASSES` such passes)."""
+        if not self.hold_in_tile or ident.prior is None or tile not in self.builder.partition:
+            return False
+        if self._samples_of(ident) > self._pass_samples.get(tile, 0):
+            return False
+        self.unheld_passes[tile] = self.unheld_passes.get(tile, 0) + 1
+        if self.unheld_passes[tile] < UNHELD_PASSES:
+            return False
+        return self._identify_from_prior(tile, ident, events)
+
+    def _identify_from_prior(self, tile: int, ident: OnlineIdentifier, events: list) -> bool:
+        """Give ``tile`` its prior as its model: the nearest identified tile's model re-centred (else the
+        bootstrap's), with the error bound the prior is known to within (``AbstractionBuilder.prior_radii_for``:
+        the Lipschitz radii ``L_g d``, ``1/2 L_df d^2`` plus the reference's own bound), so its facets are
+        certified for every model within it and the controller has a reach law there (event
+        ``tile_identified`` with ``method: prior``). False without a prior."""
+        box = self.builder.partition.box(tile)
+        prior, radii = self.builder.prior_for(tile), self.builder.prior_radii_for(tile)
+        if prior is None and self.bootstrap_model is not None:
+            prior = self.bootstrap_model.recentered(box.center)
+            _, eps_B, eps_c = lipschitz_radii(self.builder.L_df, self.builder.L_g, self.bootstrap_model.x_ref,
+                                              box.center)
+            e_B, e_c = self.bootstrap_error.radii() if self.bootstrap_error is not None else (0.0, 0.0)
+            radii = (float(eps_B + e_B), float(eps_c + e_c))
+        if prior is None or radii is None:
+            return False
+        error = IdentificationError(float(radii[0]), float(radii[1]), np.zeros(self.s.m), float("nan"))
+        self.builder.add_identified(tile, prior, error)
+        self.paused.pop(tile, None)
+        events.append({"event": "tile_identified", "tile": tile, "method": "prior", "samples": self._samples_of(ident),
+                       "steps": ident.n_steps, "passes": self.unheld_passes.get(tile, 0), "eps_B": error.eps_B,
+                       "eps_c": error.eps_c, "moved_m": ident.moved_m(), "stayed_in_tile": ident.stayed_in_tile()})
+        return True
 
     def _bootstrap_radii(self, center: np.ndarray) -> tuple[float, float] | None:
         """``(eps_B, eps_c)`` of the bootstrap prior at a tile centred at ``center``, as
@@ -372,15 +447,20 @@ class IdentificationCore:
                 # control authority may be left several times before its fit is ready).
                 events.append({"event": "identification_paused", "tile": self.identifier_tile,
                                "steps": self.identifier.n_steps})
-                self.paused[self.identifier_tile] = self.identifier
+                left, ident = self.identifier_tile, self.identifier
+                self.paused[left] = ident
                 self.identifier = None
+                if self._note_pass(left, ident, events):
+                    rebuild = True
             if (self.identifier is None and tile in self.paused and tile not in self.builder.models
                     and tile in self.builder.partition):
                 self.identifier, self.identifier_tile = self.paused.pop(tile), tile
+                self._pass_samples[tile] = self._samples_of(self.identifier)
                 events.append({"event": "identification_resumed", "tile": tile, "steps": self.identifier.n_steps})
             if (self.identifier is None and tile not in self.builder.models
                     and not self.builder.partition.is_blind(tile)):
                 self._start_identifier(tile)
+                self._pass_samples[tile] = self._samples_of(self.identifier)
         elif not dropout:
             self.tile = None
         abstraction = None

@@ -10,6 +10,10 @@ policy below ``risk.min_success_probability`` is refused as ``no_policy`` naming
 (``risk.entry_outcomes: conditioned``), the SSP runs over the entry states of the blind tiles and the
 policy carries their actions (``Policy.entry_actions``); route, success probability and expected time
 are those of the augmented MDP.
+
+An EXPLORABLE action (docs/ARCHITECTURE.md §4.11) that the robot cannot take is no longer planned: after
+:data:`EXPLORATION_ATTEMPTS` exits into another tile than the intended one, or at once when its reach law
+stalls short of the facet (:data:`EXPLORATION_STALL_S`; event ``exploration_stalled``).
 """
 
 from __future__ import annotations
@@ -28,7 +32,14 @@ MAX_ROUTE = 512
 #: Failed attempts after which an EXPLORABLE facet is not planned again (docs/ARCHITECTURE.md §4.11):
 #: more than one, since a pose noise near a facet can locate the robot in a neighbour for a step.
 EXPLORATION_ATTEMPTS = 2
-
+#: An EXPLORABLE action stalls (docs/ARCHITECTURE.md §4.11) when over the last EXPLORATION_STALL_S seconds in
+#: its tile the robot approached the action's exit facet (least-squares slope of its distance to it, so pose
+#: noise averages out) slower than EXPLORATION_STALL_FRACTION of ``reachability.exit_margin`` (the exit speed a
+#: certificate guarantees; 5 mm/s by default, 200 s for a 1 m tile): the fit's reach law holds it at a rest
+#: point short of the facet. A stall is a failed attempt that is not repeated (the
+#: facet is no longer planned at once): unlike a step located in a neighbour, it is no pose-noise accident.
+EXPLORATION_STALL_S = 5.0
+EXPLORATION_STALL_FRACTION = 0.1
 
 
 def status_level(event: dict) -> str:
@@ -139,6 +150,9 @@ class PlannerCore:
         self.last_solution = None
         #: (tile, facet) -> attempts of an EXPLORABLE action that led elsewhere (§4.11)
         self.exploration_attempts: dict[tuple[int, int], int] = {}
+        #: stall watch of the EXPLORABLE action being flown: ((tile, facet), [(t s, distance to its facet m)])
+        self._explore_track: tuple[tuple[int, int], list[tuple[float, float]]] | None = None
+        self.stall_speed = EXPLORATION_STALL_FRACTION * float(scenario["reachability.exit_margin"])
 
     def set_goal(self, goal) -> str | None:
         """Accept a new goal now (replanned at the next step), or return why it is rejected.
@@ -176,6 +190,8 @@ class PlannerCore:
                 self._note_exploration(abstraction, tile, events)
                 replan = True
                 self.tile = tile
+            if self._exploration_stalled(t_ns, x, abstraction, events):
+                replan = True
         if not replan or self.tile is None:
             return PlanOutput(None)
         self._goal_changed = False
@@ -253,6 +269,43 @@ class PlannerCore:
         self.exploration_attempts[key] = self.exploration_attempts.get(key, 0) + 1
         events.append({"event": "exploration_failed", "tile": self.tile, "facet": int(facet),
                        "intended": int(successor), "entered": entered, "attempts": self.exploration_attempts[key]})
+
+    def _exploration_stalled(self, t_ns: int, x, abstraction: Abstraction, events: list[dict]) -> bool:
+        """True (once) when the policy's EXPLORABLE action in the robot's tile has stalled (see
+        :data:`EXPLORATION_STALL_S`): it counts as :data:`EXPLORATION_ATTEMPTS` failed attempts, event
+        ``exploration_stalled``, and the caller replans without it."""
+        action = None if self.policy is None else self.policy.actions.get(self.tile)
+        info = abstraction.tiles.get(self.tile) if self.tile is not None else None
+        if action is None or info is None or not any(
+                a.label == EXPLORABLE and (a.facet, a.successor) == action for a in info.observed_actions):
+            self._explore_track = None
+            return False
+        key = (int(self.tile), int(action[0]))
+        if self.exploration_attempts.get(key, 0) >= EXPLORATION_ATTEMPTS:
+            return False
+        axis, upper = divmod(key[1], 2)
+        x = np.asarray(x, dtype=float)
+        dist = float(info.box.hi[axis] - x[axis]) if upper else float(x[axis] - info.box.lo[axis])
+        t = t_ns * 1e-9
+        if self._explore_track is None or self._explore_track[0] != key:
+            self._explore_track = (key, [])
+        track = self._explore_track[1]
+        track.append((t, dist))
+        while len(track) > 1 and t - track[1][0] >= EXPLORATION_STALL_S - 1e-9:
+            track.pop(0)          # keep the oldest sample at least a window back
+        t0 = track[0][0]
+        if t - t0 < EXPLORATION_STALL_S - 1e-9:
+            return False
+        # approach speed: least-squares slope of the distance over the window (robust to pose noise)
+        ts, ds = np.array(track).T
+        speed = -float(np.polyfit(ts - t0, ds, 1)[0])
+        if speed >= self.stall_speed:
+            return False
+        self.exploration_attempts[key] = EXPLORATION_ATTEMPTS
+        self._explore_track = None
+        events.append({"event": "exploration_stalled", "tile": key[0], "facet": key[1], "intended": int(action[1]),
+                       "window_s": round(t - t0, 9), "approach_speed": speed, "distance_m": dist})
+        return True
 
     @property
     def failed_explorations(self) -> frozenset:

@@ -69,6 +69,14 @@ DEFAULT_MAX_CENTERING_SPEED = 1.0
 #: pulls back, so a fifth of the half side per step keeps most of it in reserve for the drift-cancelling
 #: error. Binds only in small tiles or at slow control rates (1 m tiles at 20 Hz: 1 m/s moves 5 cm).
 EXCITATION_STEP_FRACTION = 0.2
+#: Holding the robot in its tile (issue 11): with ``hold_margin`` set, an excitation offset (probe or
+#: cycle) of an identification with a prior whose predicted next state (control model, one period) would
+#: lie less than ``hold_margin`` inside the tile is postponed while the centring input alone moves the
+#: robot deeper into the tile (:meth:`OnlineIdentifier.next_input`); the excitation sequence does not
+#: advance meanwhile. At the edge of the control authority (the centring input saturated, a few cm/s
+#: inward) the robot enters a tile at a corner and a 1 m/s probe carried it out at the next step, every
+#: visit. At most this long in all per identifier (s): then the offsets are played whatever they predict.
+DEFAULT_MAX_HOLD_S = 2.0
 #: Weak ridge (per sample mean) of the control model's B and c toward the prior (or zero): fixes the
 #: input directions not yet probed without overriding the data.
 DEFAULT_CONTROL_PRIOR_WEIGHT = 1e-3
@@ -727,6 +735,8 @@ class OnlineIdentifier:
         max_noisy_steps: int = DEFAULT_MAX_NOISY_STEPS,
         excursion: float = DEFAULT_EXCURSION,
         excursion_steps: int = DEFAULT_EXCURSION_STEPS,
+        hold_margin: float | None = None,
+        max_hold_s: float = DEFAULT_MAX_HOLD_S,
     ):
         if not dt > 0:
             raise ValueError(f"OnlineIdentifier: dt must be > 0, got {dt}")
@@ -762,6 +772,11 @@ class OnlineIdentifier:
         self.max_noisy_steps = int(max_noisy_steps)
         self.excursion = float(excursion)
         self.excursion_steps = max(1, int(excursion_steps))
+        #: see DEFAULT_MAX_HOLD_S; None: offsets are never postponed
+        self.hold_margin = None if hold_margin is None else float(hold_margin)
+        self.max_hold_steps = int(np.ceil(float(max_hold_s) / self.dt - 1e-9))
+        #: steps whose excitation offset was postponed (:meth:`next_input`); the sequence index leaves them out
+        self.postponed_steps = 0
         self._noisy_since = 0          # step at which the position fit took over
         self._fit_cache: tuple | None = None
         self._t: list[float] = []
@@ -975,12 +990,14 @@ class OnlineIdentifier:
         Call before :meth:`add` for the same step; ``t`` defaults to one period after the last
         :meth:`add`. The pose completes the previous step's sample for the control model. The probes and
         the cyclic excitation are scaled down where they would move the robot by more than a small part
-        of the tile per step (:meth:`excitation_scale`).
+        of the tile per step (:meth:`excitation_scale`), and, with ``hold_margin``, postponed (the centring
+        input played, the sequence not advanced) where they would carry it out of the tile while the
+        centring input gains ground (:meth:`_postpone`).
         """
         if self.noisy and x is not None and (self.prior is not None or len(self._t) > self.m):
             return self._excursion_input(x, t)
         self._base, model = self._base_and_model(x, t)
-        k = len(self._t)
+        k = len(self._t) - self.postponed_steps
         if k == 0:
             delta = np.zeros(self.m)
         elif k <= self.m:
@@ -988,7 +1005,31 @@ class OnlineIdentifier:
             delta[k - 1] = self.probe_amplitude
         else:
             delta = excitation_offsets(self.m, k - self.m, self.excitation_amplitude)[-1]
-        return _reflect_into(self._base, self.excitation_scale(model, delta) * delta, self.input_box)
+        u = _reflect_into(self._base, self.excitation_scale(model, delta) * delta, self.input_box)
+        if k > 0 and self._postpone(model, x, u):
+            self.postponed_steps += 1
+            return self._base.copy()
+        return u
+
+    def depth(self, x) -> float:
+        """How far ``x`` lies inside the tile (m): the distance to its nearest facet, negative outside."""
+        x = np.asarray(x, dtype=float).reshape(-1)
+        return float(min(np.min(x - self.tile.lo), np.min(self.tile.hi - x)))
+
+    def _postpone(self, model: AffineModel | None, x, u: np.ndarray) -> bool:
+        """Hold the excitation ``u`` back this step (see :data:`DEFAULT_MAX_HOLD_S`): an identification with a
+        prior and ``hold_margin``, the offset's predicted next state less than ``hold_margin`` inside the
+        tile, the centring input's predicted next state deeper than both it and the present pose (waiting
+        gains ground), and the identifier's postponement budget not spent."""
+        if (self.hold_margin is None or self.prior is None or model is None or x is None
+                or self.postponed_steps >= self.max_hold_steps):
+            return False
+        x = np.asarray(x, dtype=float).reshape(-1)
+        excited = self.depth(x + self.dt * model.velocity(x, u))
+        if excited >= self.hold_margin:
+            return False
+        held = self.depth(x + self.dt * model.velocity(x, self._base))
+        return held > excited and held > self.depth(x)
 
     def excursion_target(self, k: int | None = None) -> np.ndarray:
         """Centring target of the noise-aware excitation at step ``k`` (default: the coming step)."""

@@ -54,6 +54,11 @@ DEFAULTS: dict[str, Any] = {
         "entry_outcomes": None,
         "cost_model": "recovery",    # recovery (ours) | paper (eq. costUnobserved)
         "schedule": "robust",        # robust (ours) | paper (eq. openLoopcontroller)
+        # Theta of a blind tile (docs/ARCHITECTURE.md §4.7 "Theta from identified models"): identified (ours;
+        # the paper's Lipschitz radii plus the cross-tile prediction error of the identified models, a
+        # noisy fit's own error bound and the tile's within-tile remainder) | none (paper eq. dynamicsBounds
+        # alone, exact only for exact linearisations).
+        "theta_inflation": "identified",
         "n_samples": 10000,
         "failure_cost": 1000.0,
         # Base seed of the blind-tile Monte Carlo; each (tile, facet) gets its own stream
@@ -81,9 +86,13 @@ DEFAULTS: dict[str, Any] = {
     # same, but where the drift carried the robot farther from the goal it first drives back, into the
     # start tile or as close to the goal as it started, unless the way back stalls) | start_tile (its
     # model is given to the start tile; the behaviour before issue 11). docs/ARCHITECTURE.md §4.3.
+    # hold_in_tile: an identification with a prior postpones (for up to 2 s) an excitation offset whose
+    # predicted next state leaves its tile while the centring input alone gains ground, and a tile left
+    # twice without its identifier gaining a sample (crossed in one step) is identified from its prior,
+    # with the Lipschitz radii as its error bound (issue 11; false: the behaviour before).
     "identification": {"min_samples": 6, "excitation_amplitude": 1.0, "max_condition": 1.0e3,
                        "refit_while_driving": False, "noise_model": "auto", "max_velocity_error": 0.15,
-                       "max_noisy_steps": 200, "bootstrap": "return"},
+                       "max_noisy_steps": 200, "bootstrap": "return", "hold_in_tile": True},
     # max_dropout_steps: consecutive missing poses in observed tiles bridged by dead reckoning
     # (blind_planner.cores.dead_reckoning); 0 = every missing pose is sight loss (the paper). 3 from
     # the loss figures (docs/RELIABILITY.md, docs/ARCHITECTURE.md §4.10): at 40 % loss 0 fails 10/10
@@ -136,6 +145,7 @@ _ENUMS = {
     "risk.estimator": ("rollout", "paper"),
     "exploration.uncertified_facets": ("explore", "exclude"),
     "risk.entry_outcomes": ("conditioned", "pooled"),
+    "risk.theta_inflation": ("identified", "none"),
     "risk.cost_model": ("recovery", "paper"),
     "risk.schedule": ("robust", "paper"),
     "risk.blind_time": ("mean", "quantile", "margin"),
@@ -155,7 +165,7 @@ _NON_NEGATIVE = ("lipschitz.L_df", "lipschitz.L_g", "risk.lambda", "sim.real_tim
 _INTEGERS = ("risk.n_samples", "risk.seed", "sim.seed", "gate.seed", "identification.min_samples",
              "control.max_dropout_steps", "identification.max_noisy_steps")
 _AT_LEAST = {"identification.min_samples": 3, "identification.max_noisy_steps": 1}
-_BOOLS = ("sim.lockstep", "sim.gui", "identification.refit_while_driving")
+_BOOLS = ("sim.lockstep", "sim.gui", "identification.refit_while_driving", "identification.hold_in_tile")
 
 
 class ScenarioError(ConfigError):

@@ -1,8 +1,10 @@
 """A seeded family of random scenarios for one dynamics, screened by the oracle and flown in process.
 
 ``python -m blind_planner.tools.scenario_family --base config/case_study.yaml --count N --seed S --out DIR
-[--lambdas 1 300] [--jobs 1] [--set KEY=VALUE ...] [--partition initial|finest] [--cells N]``
-(``--out DIR --summary-only`` recomputes the summary of an existing table; docs/ARCHITECTURE.md §7.5; issue 11 item 6):
+[--lambdas 1 300] [--jobs 1] [--set KEY=VALUE ...] [--partition initial|finest] [--cells N] [--only ID ...]
+[--folders]`` (``--out DIR --summary-only`` recomputes the summary of an existing table; ``--only 000 013`` flies
+only those scenarios of the family, ``--folders`` writes a run folder per run under ``DIR/runs/``;
+docs/ARCHITECTURE.md §7.5; issue 11 item 6):
 
 1. **Generation** (:func:`generate_family`, seeded, deterministic). Every scenario keeps the base
    scenario's dynamics and constants and draws a start (anywhere in the workspace down to
@@ -198,13 +200,14 @@ def generate_family(base_raw: dict, count: int, seed: int, partition: str = "ini
     return family, dict(sorted(refused.items()))
 
 
-def _run_one(raw: dict, lam: float) -> dict:
-    """One closed loop (``risk.lambda = lam``); the metrics the table needs and the wall time."""
-    from blind_planner.run.in_process import run_closed_loop  # loaded in the worker, not at import
+def _run_one(raw: dict, lam: float, folder: str | None = None) -> dict:
+    """One closed loop (``risk.lambda = lam``); the metrics the table needs and the wall time. With ``folder``
+    the run writes a run folder there (``run.in_process.run_to_folder``: trajectory, events, views, report)."""
+    from blind_planner.run.in_process import run_closed_loop, run_to_folder  # loaded in the worker, not at import
 
     wall0 = time.perf_counter()
-    res = run_closed_loop(Scenario.from_dict(raw, [f"risk.lambda={lam!r}"]))
-    m = res.metrics
+    scenario = Scenario.from_dict(raw, [f"risk.lambda={lam!r}"])
+    m = run_to_folder(scenario, folder).metrics if folder is not None else run_closed_loop(scenario).metrics
     return {"result": m["result"], "failure_reason": m["failure_reason"], "traversal_time_s": m["traversal_time_s"],
             "sim_time_s": m.get("sim_time_s"), "wall_time_s": round(time.perf_counter() - wall0, 2)}
 
@@ -268,9 +271,15 @@ def format_summary(summary: dict) -> str:
     return "\n".join(lines)
 
 
+def run_folder(out_dir: Path, member: FamilyScenario, lam: float) -> str:
+    """``DIR/runs/<scenario id>_lam<lambda>``: the run folder of ``--folders``."""
+    return str(out_dir / "runs" / f"{member.scenario_id}_lam{float(lam):g}")
+
+
 def run_family(family: list[FamilyScenario], lambdas: list[float], out_dir: Path, jobs: int = 1,
-               log=None) -> list[dict]:
-    """Fly every scenario for every lambda; family.csv gets each row as it ends (in job order)."""
+               log=None, folders: bool = False) -> list[dict]:
+    """Fly every scenario for every lambda; family.csv gets each row as it ends (in job order). ``folders``:
+    every run also writes its run folder (:func:`run_folder`)."""
     jobs_list = [(m, float(lam)) for m in family for lam in lambdas]
     rows: list[dict] = []
     with (out_dir / "family.csv").open("w", newline="") as fh:
@@ -288,12 +297,15 @@ def run_family(family: list[FamilyScenario], lambdas: list[float], out_dir: Path
                     f"{row['result']} {row['failure_reason']} t={row['traversal_time_s']} ratio={row['ratio']} "
                     f"(wall {row['wall_time_s']} s)")
 
+        def where(member: FamilyScenario, lam: float) -> str | None:
+            return run_folder(out_dir, member, lam) if folders else None
+
         if jobs <= 1:
             for member, lam in jobs_list:
-                record(member, lam, _run_one(member.raw, lam))
+                record(member, lam, _run_one(member.raw, lam, where(member, lam)))
         else:
             with ProcessPoolExecutor(max_workers=jobs) as pool:
-                futures = [pool.submit(_run_one, m.raw, lam) for m, lam in jobs_list]
+                futures = [pool.submit(_run_one, m.raw, lam, where(m, lam)) for m, lam in jobs_list]
                 for (member, lam), fut in zip(jobs_list, futures):
                     record(member, lam, fut.result())
     return rows
@@ -339,6 +351,11 @@ def main(argv=None) -> int:
     ap.add_argument("--cells", type=int, default=DEFAULT_CELLS, help="the oracle's time-bound grid")
     ap.add_argument("--summary-only", action="store_true",
                     help="only recompute the summary of DIR/family.csv (e.g. of a family stopped early)")
+    ap.add_argument("--only", nargs="+", default=None, metavar="ID",
+                    help="fly only these scenario ids of the generated family (e.g. 000 013); the family is "
+                         "generated in full, so the ids name the same scenarios")
+    ap.add_argument("--folders", action="store_true",
+                    help="write a run folder per run, DIR/runs/<id>_lam<lambda> (trajectory, events, views, report)")
     args = ap.parse_args(argv)
     if args.summary_only:
         print(format_summary(resummarize(Path(args.out))))
@@ -375,11 +392,17 @@ def main(argv=None) -> int:
     family, refused = generate_family(base_raw, args.count, args.seed, args.partition, args.cells,
                                       on_scenario=on_scenario)
     gen_wall = time.perf_counter() - wall0
-    rows = run_family(family, args.lambdas, out, args.jobs, log)
+    if args.only is not None:
+        unknown = sorted(set(args.only) - {m.scenario_id for m in family})
+        if unknown:
+            print(f"error: --only: no scenario {', '.join(unknown)} in a family of {len(family)}", file=sys.stderr)
+            return 2
+        family = [m for m in family if m.scenario_id in set(args.only)]
+    rows = run_family(family, args.lambdas, out, args.jobs, log, folders=args.folders)
     summary = summarize(rows, args.lambdas)
     write_json_atomic(out / "family.json", {
         "base": str(args.base), "overrides": args.overrides, "count": args.count, "seed": args.seed,
-        "lambdas": args.lambdas, "oracle_partition": args.partition, "refused_candidates": refused,
+        "lambdas": args.lambdas, "only": args.only, "oracle_partition": args.partition, "refused_candidates": refused,
         "generation_wall_s": round(gen_wall, 1), "wall_s": round(time.perf_counter() - wall0, 1),
         "summary": summary})
     print(format_summary(summary))

@@ -1,0 +1,101 @@
+"""How far a model predicted from an identified tile can be from the truth: Theta inflation for
+blind tiles (docs/ARCHITECTURE.md §4.7 "Theta from identified models").
+
+Paper eq. dynamicsBounds gives radii that hold when the reference model is the *exact*
+linearisation of the truth at its tile's centre. An identified model is not: its ``A`` is mostly the
+ridge's (the data spread a few centimetres), so its drift error grows with the distance it is
+predicted over (0.15 1/s in ``A`` and 0.06-0.08 m/s in ``c`` on the case study, docs/ARCHITECTURE.md
+§4.7). Two terms are added to Theta:
+
+* the **cross-tile prediction error** ``e(d) = e_0 + e_A d`` (m/s; :func:`cross_tile_prediction_error`):
+  for every ordered pair of identified tiles ``(i, j)`` at distance ``d_ij``, the residual of
+  predicting tile ``j``'s identified velocity from tile ``i``'s model, beyond what the Lipschitz
+  constants allow (``1/2 L_df d^2 + L_g d ||u||``), at every vertex of the input box, per metre of
+  ``d_ij``; ``e_A`` is the largest (``e_0 = 0``). Residual-based: it measures the identification
+  error only along the directions identified tiles can check each other in, and is zero below two
+  tiles, so it narrows the gap without closing it (docs/ARCHITECTURE.md §4.7 gives the measured
+  containment);
+* the **within-tile remainder** of the blind tile itself (docs/ARCHITECTURE.md §9.3):
+  ``1/2 L_df r^2`` on ``c`` and ``L_g r`` on ``B`` with ``r`` its half-diagonal, since Theta's affine
+  models stand for a nonlinear field over the whole tile.
+
+:func:`inflated_model_set` applies both (and a noisy fit's own error bound) to a predicted Theta.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from blind_planner.geometry.boxes import Box
+from blind_planner.models.affine import AffineModel, ModelSet
+
+
+@dataclass(frozen=True)
+class PredictionError:
+    """``e(d) = e_0 + e_A d`` (m/s): velocity error of a model predicted ``d`` metres from its
+    identified tile, beyond the Lipschitz bound; ``n_pairs`` ordered tile pairs measured it."""
+
+    e_0: float = 0.0
+    e_A: float = 0.0
+    n_pairs: int = 0
+
+    def at(self, distance: float) -> float:
+        """``e_0 + e_A * distance`` (m/s)."""
+        return float(self.e_0 + self.e_A * float(distance))
+
+    def to_dict(self) -> dict:
+        return {"e_0": float(self.e_0), "e_A": float(self.e_A), "n_pairs": int(self.n_pairs)}
+
+
+def pair_excess(source: AffineModel, target: AffineModel, L_df: float, L_g: float, input_box: Box) -> float:
+    """Largest residual (m/s) of predicting ``target``'s velocity at its centre from ``source``,
+    beyond ``1/2 L_df d^2 + L_g d ||u||``, over the vertices of ``input_box`` and ``u = 0``."""
+    d_vec = np.asarray(target.x_ref, dtype=float) - np.asarray(source.x_ref, dtype=float)
+    d = float(np.linalg.norm(d_vec))
+    inputs = np.vstack([np.zeros(input_box.n), input_box.vertices])   # (K, m)
+    predicted = source.A @ d_vec + inputs @ source.B.T + source.c     # (K, n)
+    identified = inputs @ target.B.T + target.c
+    residual = np.linalg.norm(identified - predicted, axis=1)
+    allowed = 0.5 * L_df * d * d + L_g * d * np.linalg.norm(inputs, axis=1)
+    return float(max(0.0, np.max(residual - allowed)))
+
+
+def cross_tile_prediction_error(models: Mapping[int, AffineModel], L_df: float, L_g: float,
+                                input_box: Box) -> PredictionError:
+    """:class:`PredictionError` from every ordered pair of the identified ``models`` (tile id -> model
+    about its centre): ``e_A = max_ij excess_ij / d_ij`` (the largest residual per metre, ``e_0 = 0``),
+    the envelope through the origin, which keeps every pair inside it and, unlike a fitted intercept,
+    grows with the distances blind tiles are predicted over (further than neighbouring tiles). Zero
+    with fewer than two models."""
+    items = sorted(models.items())
+    per_metre = []
+    for i, (_, src) in enumerate(items):
+        for j, (_, dst) in enumerate(items):
+            d = float(np.linalg.norm(np.asarray(dst.x_ref) - np.asarray(src.x_ref)))
+            if i != j and d > 0:
+                per_metre.append(pair_excess(src, dst, L_df, L_g, input_box) / d)
+    return PredictionError(0.0, max(per_metre, default=0.0), len(per_metre))
+
+
+def inflated_model_set(theta: ModelSet, box: Box, distance: float, error: PredictionError,
+                       L_df: float, L_g: float, fit_radii: tuple[float, float] = (0.0, 0.0)) -> ModelSet:
+    """Theta of a blind tile ``box`` predicted ``distance`` metres from its reference, inflated by the
+    cross-tile prediction ``error``, the reference's own noisy-fit radii ``fit_radii = (eps_B, eps_c)``
+    (:meth:`IdentificationError.radii`, zeros for a noise-free fit) and the tile's within-tile
+    remainder; the centre is unchanged.
+
+    ``eps_A += e_A``, ``eps_B += fit_eps_B + L_g r``, ``eps_c += e(distance) + fit_eps_c + 1/2 L_df r^2``
+    with ``r`` the half-diagonal of ``box`` (the prediction error at a point ``w`` from the tile's
+    centre is at most ``e_0 + e_A (distance + ||w||)``).
+    """
+    r = 0.5 * float(np.linalg.norm(np.asarray(box.hi) - np.asarray(box.lo)))
+    eps_B_fit, eps_c_fit = (float(v) for v in fit_radii)
+    return ModelSet(theta.center, float(theta.eps_A + error.e_A),
+                    float(theta.eps_B + eps_B_fit + L_g * r),
+                    float(theta.eps_c + error.at(distance) + eps_c_fit + 0.5 * L_df * r * r))
+
+
+__all__ = ["PredictionError", "cross_tile_prediction_error", "inflated_model_set", "pair_excess"]
