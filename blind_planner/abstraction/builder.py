@@ -532,6 +532,7 @@ class AbstractionBuilder:
         # entry facets with a neighbour: where the tile can be entered from (conditioned outcomes only)
         entries = tuple(j for j in range(2 * p.n) if p.neighbors(info.tile_id, j)) \
             if self.entry_outcomes == "conditioned" else ()
+        theta = None if near is None else self.blind_model_set(info.tile_id, near)   # the tile's, every facet's
         for k in range(2 * p.n):
             nbrs = p.neighbors(info.tile_id, k)
             if not nbrs or near is None:
@@ -539,7 +540,6 @@ class AbstractionBuilder:
                 continue
             ref_id, ref_model = near
             dist = float(np.linalg.norm(ref_model.x_ref - box.center))
-            theta = self.blind_model_set(info.tile_id, near)
             cached = self._blind_cache.get((info.tile_id, k))
             # Re-solve when the reference got materially closer (Theta's radii halved) or the
             # reference tile's model was re-identified. The cache holds per-facet results;
