@@ -2,7 +2,8 @@
 
 The same layers as the run figure (``blind-planner plot``). Namespaces: ``tiles`` (one flat cube per
 tile: observed grey, blind dark, identified green, start yellow, target gold), ``facets`` (a short
-arrow per certified facet, blue, and per excluded facet, red, from the tile's ``facet_labels``; id
+arrow per certified facet, blue, per explorable facet, orange (worth a try, docs/ARCHITECTURE.md
+§4.11), and per excluded facet, red, from the tile's ``facet_labels``; id
 ``tile * 2n + facet``), ``policy`` (an arrow per tile toward its policy facet: blue observed, red
 blind), ``route`` (a red line strip through the nominal route's tile centres, id 0). Every id is
 stable, so a viewer updates in place; a DELETEALL first clears tiles that a split retired. :func:`vehicle_marker` is the
@@ -23,7 +24,8 @@ _COLORS = {
     "observed": (0.7, 0.7, 0.7, 0.25), "identified": (0.2, 0.8, 0.2, 0.35), "blind": (0.1, 0.1, 0.1, 0.6),
     "target": (1.0, 0.8, 0.0, 0.6), "arrow_obs": (0.1, 0.3, 1.0, 0.9), "arrow_blind": (1.0, 0.1, 0.1, 0.9),
     "route": (1.0, 0.0, 0.0, 1.0), "start": (1.0, 1.0, 0.0, 0.6), "certified": (0.1, 0.3, 1.0, 0.8),
-    "excluded": (1.0, 0.1, 0.1, 0.8), "vehicle_seen": (0.1, 0.8, 0.1, 1.0), "vehicle_blind": (0.9, 0.1, 0.1, 1.0),
+    "excluded": (1.0, 0.1, 0.1, 0.8), "explorable": (1.0, 0.55, 0.1, 0.8),
+    "vehicle_seen": (0.1, 0.8, 0.1, 1.0), "vehicle_blind": (0.9, 0.1, 0.1, 1.0),
 }
 #: Diameter of the vehicle sphere (m).
 VEHICLE_SIZE_M = 0.3
@@ -62,7 +64,7 @@ def abstraction_markers(abstraction, policy=None, stamp_ns: int = 0, frame_id: s
         arr.markers.append(m)
         labels = list(getattr(info, "facet_labels", []) or [])
         for facet, label in enumerate(labels):
-            if label not in ("certified", "excluded"):
+            if label not in ("certified", "explorable", "excluded"):
                 continue
             f = Marker()
             f.header.frame_id, f.header.stamp = frame_id, stamp

@@ -1,6 +1,9 @@
-"""Test isolation: each test process gets its own ROS domain, localhost discovery and log dir."""
+"""Test isolation: each test process gets its own ROS domain, localhost discovery and log dir.
+
+The log dir is removed when every test passed and kept (its path printed) when one failed."""
 
 import os
+import shutil
 import sys
 import tempfile
 from pathlib import Path
@@ -19,11 +22,25 @@ _LOG_DIR = tempfile.mkdtemp(prefix="blind_planner_test_ros_log_")
 os.environ.update(ros_env.isolated_env(_DOMAIN_ID, _LOG_DIR))
 
 
+_EXIT_STATUS = {"value": None}
+
+
+def pytest_sessionfinish(session, exitstatus):
+    _EXIT_STATUS["value"] = int(exitstatus)
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    if int(exitstatus) != 0:
+        terminalreporter.write_line(f"ROS logs of this test process kept in {_LOG_DIR}")
+
+
 def pytest_unconfigure(config):
     try:
         _LEASE.__exit__(None, None, None)
     except Exception:
         pass
+    if _EXIT_STATUS["value"] == 0:
+        shutil.rmtree(_LOG_DIR, ignore_errors=True)
 
 
 @pytest.fixture

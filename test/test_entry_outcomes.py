@@ -331,6 +331,20 @@ def test_blind_route_plays_the_entry_action(conditioned):
     assert [(leg.tile_id, leg.exit_facet) for leg in legs] == [(B1, 3)] and final == 9
 
 
+def test_blind_route_enters_through_the_facet_of_the_tile_that_leads_in(conditioned):
+    """The one-step prediction still lies in observed tile 1 (below B1) whose policy action leads up
+    into B1, while the last observed tile on record is WEST: B1 is entered through its -x2 facet (2),
+    facing tile 1, and plays that entry's action, not the one for an entry from WEST (facet 0)."""
+    s, _, a = conditioned
+    below = a.locate(np.array([1.5, 0.5]))
+    assert below == 1 and a.facing_facet(B1, below) == 2
+    pol = Policy(1, a.version, 0, WEST, {WEST: (1, B1), below: (3, B1), B1: (1, B2), B2: (1, EAST)}, {},
+                 [below, B1], 1.0, None, None, None, [], {(B1, 0): (1, B2), (B1, 2): (3, 9), (B2, 0): (1, EAST)})
+    x = np.array([1.5, 0.9])                     # in tile 1, about to cross into B1
+    legs, final = nominal_blind_legs(x, a, pol, last_observed_tile=WEST)
+    assert [(leg.tile_id, leg.exit_facet) for leg in legs] == [(B1, 3)] and final == 9
+
+
 def test_planner_publishes_entry_actions_and_the_augmented_route(conditioned):
     s, _, a = conditioned
     pol = PlannerCore(s).step(0, s.start, a, True).policy

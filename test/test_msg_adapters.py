@@ -367,7 +367,7 @@ def test_decode_document_round_trips_policy():
 
 
 def test_markers_have_the_figures_layers_with_stable_ids():
-    """Issue 12 item 2: facet reachability arrows (certified blue, excluded red), start and target
+    """Issue 12 item 2: facet reachability arrows (certified blue, explorable orange, excluded red), start and target
     tiles, the route strip; ids derived from tile and facet so viewers update in place."""
     from visualization_msgs.msg import Marker
 
@@ -378,13 +378,15 @@ def test_markers_have_the_figures_layers_with_stable_ids():
     labels0 = ["excluded", "certified", "uncertain", "boundary"]
     tiles = {0: TileInfo(0, Box([0, 0], [1, 1]), False, facet_labels=labels0),
              1: TileInfo(1, Box([1, 0], [2, 1]), False,
-                         facet_labels=["certified", "boundary", "uncertain", "uncertain"]),
+                         facet_labels=["certified", "boundary", "explorable", "uncertain"]),
              2: TileInfo(2, Box([2, 0], [3, 1]), True)}
     a = Abstraction(3, 0, tiles, target_tile=0)
     p = Policy(1, 3, 0, 2, {2: (0, 1), 1: (0, 0)}, {0: 0.0, 1: 1.0, 2: 2.0}, [2, 1, 0])
     first, again = abstraction_markers(a, p, 5), abstraction_markers(a, p, 6)
     facets = [m for m in first.markers if m.ns == "facets"]
-    assert sorted((m.id, m.color.b > m.color.r) for m in facets) == [(0, False), (1, True), (4, True)]
+    assert sorted((m.id, m.color.b > m.color.r) for m in facets) == [(0, False), (1, True), (4, True), (6, False)]
+    explorable = next(m for m in facets if m.id == 6)
+    assert (explorable.color.r, explorable.color.g) == (1.0, 0.55)          # orange, not the excluded red
     colours = {m.id: (m.color.r, m.color.g) for m in first.markers if m.ns == "tiles"}
     assert colours[2] == (1.0, 1.0) and colours[0] == (1.0, 0.8)      # start yellow, target gold
     route = [m for m in first.markers if m.ns == "route"]

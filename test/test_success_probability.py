@@ -135,6 +135,29 @@ def test_planner_publishes_success_probability_and_the_risky_actions(oracle_worl
     assert replanned["success_probability"] == p.success_probability
 
 
+def test_risky_actions_name_the_entry_state_they_are_taken_in(oracle_world):
+    """With entry-conditioned outcomes a blind action recurs in its tile's entry states: each row of
+    ``risky_actions`` names its entry facet, so no two rows are the same (tile, facet, successor, entry)."""
+    s, a, _ = oracle_world
+    doc = Abstraction.from_dict(a.to_dict())
+    for info in doc.tiles.values():
+        for b in info.blind_actions:
+            b.outcomes = {b.successor: 0.95, FAILURE: 0.05}
+            if b.entry_outcomes:
+                b.entry_outcomes = {j: dict(b.outcomes) for j in b.entry_outcomes}
+    assert any(b.entry_outcomes for info in doc.tiles.values() for b in info.blind_actions)
+    sc = Scenario.from_dict(s.data, ["risk.failure_cost=0.001", "risk.min_success_probability=0"])
+    p = PlannerCore(sc).step(0, sc.start, doc, True).policy
+    keys = [(r["tile"], r["facet"], r["successor"], r["entry"]) for r in p.risky_actions]
+    assert keys and len(keys) == len(set(keys))
+    first_blind = next(t for t in p.route if doc.tiles[t].blind)
+    entered = [r for r in p.risky_actions if r["tile"] == first_blind]
+    facing = doc.facing_facet(first_blind, p.route[p.route.index(first_blind) - 1])
+    assert [r["entry"] for r in entered] == [facing]          # entered from the observed tile before it
+    assert sum(r["share"] for r in p.risky_actions) == pytest.approx(1 - p.success_probability, abs=1e-12)
+    assert Policy.from_dict(p.to_dict()).risky_actions == p.risky_actions
+
+
 def test_a_policy_below_the_minimum_is_refused_and_the_run_ends_with_the_reason(oracle_world):
     s, doc = _risky_world(oracle_world, 0.2)
     sc = Scenario.from_dict(s.data, ["risk.failure_cost=0.001"])   # default risk.min_success_probability

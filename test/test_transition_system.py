@@ -180,6 +180,13 @@ def test_nominal_blind_sequence_detects_cycles_and_missing_actions():
     assert ts.nominal_blind_sequence(pol, "A").stop_reason == "no_action"
     with pytest.raises(InvalidModelError, match="start tile"):
         ts.nominal_blind_sequence(pol, "nowhere")
+    # an entry state that does not exist is a validation error naming tile and facet, not a KeyError
+    with pytest.raises(InvalidModelError, match="'B1' has no entry state for facet 3"):
+        ts.nominal_blind_sequence(pol, "B1", entry=3)
+    with pytest.raises(InvalidModelError, match="'nowhere' is not a tile"):
+        ts.action_of(pol, "nowhere")
+    with pytest.raises(InvalidModelError, match="no entry state for facet 0"):
+        ts.action_of(pol, "A", entry=0)
 
 
 def test_policy_is_optimal_against_exhaustive_evaluation():

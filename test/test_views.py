@@ -148,7 +148,7 @@ def test_excluded_facets_are_red_arrows_and_blind_tiles_shaded():
              {"id": 2, "lo": [1.0, 0.0], "hi": [2.0, 1.0], "blind": True, "identified": False,
               "facets": ["certified", "excluded", "boundary", "boundary"]},
              {"id": 3, "lo": [2.0, 0.0], "hi": [3.0, 1.0], "blind": False, "identified": False,
-              "facets": ["uncertain"] * 4}]
+              "facets": ["explorable", "uncertain", "uncertain", "uncertain"]}]
     hist = ViewHistory([{"kind": "abstraction", "stamp_ns": 0, "version": 1, "target_tile": 3, "tiles": tiles}],
                        [{"kind": "policy", "stamp_ns": 0, "version": 1, "abstraction_version": 1, "start_tile": 1,
                          "route": [1, 2, 3], "route_facets": [1, 1], "goal": None}])
@@ -162,6 +162,8 @@ def test_excluded_facets_are_red_arrows_and_blind_tiles_shaded():
     quivers = {q.get_gid(): q for q in ax.collections if isinstance(q, Quiver)}
     assert quivers["excluded"].N == 2 and quivers["certified"].N == 2
     assert tuple(quivers["excluded"].get_facecolor()[0]) == to_rgba(fig_mod.EXCLUDED_COLOR)
+    assert quivers["explorable"].N == 1
+    assert tuple(quivers["explorable"].get_facecolor()[0]) == to_rgba(fig_mod.EXPLORABLE_COLOR)
     blind = _gids(ax, "tile:blind:")
     assert len(blind) == 1 and blind[0].get_facecolor() == to_rgba(fig_mod.BLIND_COLOR)
     route = _line(ax, "route").get_xydata()

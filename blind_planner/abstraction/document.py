@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -247,7 +248,8 @@ class Policy:
     #: expected time (s) from start_tile to a terminal under the time cost (lambda and failure_cost left out, §4.8)
     expected_time_s: float | None = None
     #: the blind actions the policy may take whose boundary exits carry its failure probability, largest
-    #: share first: {"tile", "facet", "successor", "p_failure" (FAILURE outcome when taken), "share"}
+    #: share first: {"tile", "facet", "successor", "entry" (the facet the tile is entered through: its entry
+    #: state, None: unknown entry), "p_failure" (FAILURE outcome when taken), "share"}
     risky_actions: list[dict] = field(default_factory=list)
     #: (blind tile, entry facet) -> (facet, intended successor): the action of the SSP state of a blind tile
     #: entered through that facet (``risk.entry_outcomes: conditioned``, docs/ARCHITECTURE.md §4.8); ``actions``
@@ -280,9 +282,7 @@ class Policy:
                 "goal": None if self.goal is None else [float(v) for v in self.goal],
                 "success_probability": _finite_or_none(self.success_probability),
                 "expected_time_s": _finite_or_none(self.expected_time_s),
-                "risky_actions": [{"tile": int(r["tile"]), "facet": int(r["facet"]), "successor": int(r["successor"]),
-                                   "p_failure": float(r["p_failure"]), "share": float(r["share"])}
-                                  for r in self.risky_actions]}
+                "risky_actions": [_risky_row(r) for r in self.risky_actions]}
 
     @classmethod
     def from_dict(cls, d: dict) -> Policy:
@@ -294,13 +294,19 @@ class Policy:
                    [int(r) for r in d["route"]], float(d.get("lambda", 1.0)),
                    None if d.get("goal") is None else [float(v) for v in d["goal"]],
                    opt("success_probability"), opt("expected_time_s"),
-                   [{"tile": int(r["tile"]), "facet": int(r["facet"]), "successor": int(r["successor"]),
-                     "p_failure": float(r["p_failure"]), "share": float(r["share"])}
-                    for r in d.get("risky_actions", [])],
+                   [_risky_row(r) for r in d.get("risky_actions", [])],
                    {_entry_key(k): _action_pair(v) for k, v in (d.get("entry_actions") or {}).items()})
 
 
 _ENTRY_KEY = re.compile(r"([0-9]+):([0-9]+)")
+
+
+def _risky_row(r: Mapping) -> dict:
+    """One ``Policy.risky_actions`` row with its types checked (``entry`` None: unknown entry)."""
+    entry = r.get("entry")
+    return {"tile": int(r["tile"]), "facet": int(r["facet"]), "successor": int(r["successor"]),
+            "entry": None if entry is None else int(entry), "p_failure": float(r["p_failure"]),
+            "share": float(r["share"])}
 
 
 def _entry_key(text) -> tuple[int, int]:

@@ -25,19 +25,26 @@ from blind_planner.geometry.partition import entry_facet_index
 MAX_LEGS = 64
 
 
-def first_blind_tile(entry_state, abstraction: Abstraction, policy: Policy, last_observed_tile=None):
-    """The blind tile the schedule starts in: the one containing ``entry_state``, or, when that
-    one-step prediction still lies in an observed tile, the policy's successor of the last
-    observed tile."""
+def first_blind_step(entry_state, abstraction: Abstraction, policy: Policy, last_observed_tile=None):
+    """``(blind tile, predecessor)`` the schedule starts with: the tile containing ``entry_state``,
+    entered from ``last_observed_tile``; or, when that one-step prediction still lies in an observed
+    tile, the policy's successor of that tile (entered from it), else of ``last_observed_tile``.
+    ``(None, None)`` when none applies. The predecessor decides the entry facet, so it is the tile
+    whose policy action leads into the blind tile, not always the last observed one."""
     tile = abstraction.locate(entry_state)
     if tile is not None and abstraction.tiles[tile].blind:
-        return tile
+        return tile, last_observed_tile
     for start in (tile, last_observed_tile):
         if start is not None and start in policy.actions:
             successor = policy.actions[start][1]
             if successor in abstraction.tiles and abstraction.tiles[successor].blind:
-                return successor
-    return None
+                return successor, start
+    return None, None
+
+
+def first_blind_tile(entry_state, abstraction: Abstraction, policy: Policy, last_observed_tile=None):
+    """The blind tile of :func:`first_blind_step`."""
+    return first_blind_step(entry_state, abstraction, policy, last_observed_tile)[0]
 
 
 def recovery_blind_tile(state, abstraction: Abstraction) -> int | None:
@@ -79,7 +86,7 @@ def blind_action_of(policy: Policy, tile, entry: int | None):
 def nominal_blind_legs(entry_state, abstraction: Abstraction, policy: Policy, last_observed_tile=None,
                        start_tile=None):
     """``(legs, final_observed_tile)`` for the blind sequence starting at ``start_tile`` (default
-    :func:`first_blind_tile`, entered from ``last_observed_tile``; a given ``start_tile`` (RECOVER)
+    :func:`first_blind_step`, entered from its predecessor; a given ``start_tile`` (RECOVER)
     has an unknown entry). Each tile plays :func:`blind_action_of` its entry facet.
 
     Returns ``([], None)`` when there is no blind tile to start in or no usable policy action.
@@ -87,8 +94,8 @@ def nominal_blind_legs(entry_state, abstraction: Abstraction, policy: Policy, la
     from blind_planner.blind.schedule import Leg
 
     if start_tile is None:
-        tile = first_blind_tile(entry_state, abstraction, policy, last_observed_tile)
-        entry = entry_facet_of(abstraction, tile, last_observed_tile)
+        tile, predecessor = first_blind_step(entry_state, abstraction, policy, last_observed_tile)
+        entry = entry_facet_of(abstraction, tile, predecessor)
     else:
         tile, entry = start_tile, None
     legs = []

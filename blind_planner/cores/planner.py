@@ -131,6 +131,11 @@ def blocking_facets(abstraction: Abstraction, start_tile: int, failed_exploratio
     return out
 
 
+def _entered(entry: int | None) -> str:
+    """`` (entered through facet j)`` for an entry state's row of ``risky_actions``, else ``""``."""
+    return "" if entry is None else f" (entered through facet {int(entry)})"
+
+
 class PlannerCore:
     def __init__(self, scenario: Scenario, lam: float | None = None):
         self.s = scenario
@@ -208,10 +213,11 @@ class PlannerCore:
             return PlanOutput(None, events, True, reason)
         success = float(system.success_probability(sol)[start_state])
         risky = [{"tile": int(system.choice_tile[c]), "facet": int(system.choice_facet[c]),
-                  "successor": int(system.mdp.actions[c][2]), "p_failure": p_fail, "share": share}
+                  "successor": int(system.mdp.actions[c][2]),
+                  "entry": system.state_entry[int(system.mdp.choice_state[c])], "p_failure": p_fail, "share": share}
                  for c, p_fail, share in system.failure_shares(sol, self.tile)]
         if success < self.min_success:
-            worst = "; ".join(f"tile {r['tile']} facet {r['facet']} -> {r['successor']}: "
+            worst = "; ".join(f"tile {r['tile']}{_entered(r['entry'])} facet {r['facet']} -> {r['successor']}: "
                               f"p_failure {r['p_failure']:.3f}, share {r['share']:.3f}" for r in risky[:5])
             reason = (f"the SSP policy from tile {self.tile} reaches the goal tile {goal_tile} with probability "
                       f"{success:.4f} < risk.min_success_probability = {self.min_success:g}; "

@@ -198,10 +198,22 @@ class TransitionSystem:
         """:func:`blind_planner.planning.ssp.solve_ssp` with the terminals of this system."""
         return solve_ssp(self.mdp, self.terminal_states, **kwargs)
 
+    def state_index(self, tile_id: Hashable, entry: int | None = None) -> int:
+        """MDP state of ``tile_id`` (entered through facet ``entry``; None: its own state).
+        :class:`InvalidModelError` naming the tile and facet when there is no such state."""
+        if entry is None:
+            if tile_id not in self.state_of:
+                raise InvalidModelError(f"tile {tile_id!r} is not a tile of this transition system")
+            return self.state_of[tile_id]
+        if (tile_id, entry) not in self.entry_state_of:
+            raise InvalidModelError(f"tile {tile_id!r} has no entry state for facet {entry!r} (only blind tiles "
+                                    "entered through a facet some action crosses have one)")
+        return self.entry_state_of[(tile_id, entry)]
+
     def action_of(self, policy: SSPSolution | np.ndarray, tile_id: Hashable, entry: int | None = None) -> tuple | None:
         """Action label (tile_id, facet, intended successor tile id) chosen at ``tile_id`` (entered
         through facet ``entry``: its entry state; None: the tile's own state), or None."""
-        s = self.state_of[tile_id] if entry is None else self.entry_state_of[(tile_id, entry)]
+        s = self.state_index(tile_id, entry)
         c = int(_policy_array(policy)[s])
         return None if c < 0 else self.mdp.actions[c]
 
@@ -296,7 +308,7 @@ class TransitionSystem:
         if start_tile not in self.state_of or start_tile is FAILURE:
             raise InvalidModelError(f"start tile {start_tile!r} is not a tile of this transition system")
         limit = len({t for t, b in zip(self.tile_ids, self.blind) if b}) + 1 if max_length is None else int(max_length)
-        s = self.state_of[start_tile] if entry is None else self.entry_state_of[(start_tile, entry)]
+        s = self.state_index(start_tile, entry)
         tiles, facets, choices, visited = [start_tile], [], [], {start_tile}
         entries = [self.state_entry[s]]
         reason = "goal" if s == self.goal_state else ""

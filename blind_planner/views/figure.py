@@ -1,14 +1,16 @@
 """The paper's Fig. 1 from run folders: one row per run, one panel per sim-time instant.
 
 Each panel shows what the planner knew at that instant (views.jsonl): the partition, blind tiles
-shaded, the start tile yellow, the target tile green, certified (blue) and excluded (red) facet
-reachability arrows, the policy's nominal route (red line), and the true trajectory so far (black).
+shaded, the start tile yellow, the target tile green, certified (blue), explorable (orange,
+docs/ARCHITECTURE.md §4.11) and excluded (red) facet reachability arrows, the policy's nominal route
+(red line), and the true trajectory so far (black).
 Pure functions of the parsed folders (:mod:`blind_planner.views.run_folder`) returning a matplotlib
 :class:`~matplotlib.figure.Figure` drawn on the Agg canvas (no pyplot, no display). States of more
 than two dimensions are drawn in their first two coordinates.
 
 Artists carry a ``gid`` saying what they are (``tile:<role>:<id>`` with role start, target, blind or
-observed; ``certified``, ``excluded``, ``route``, ``trajectory``, ``position``, ``blind_region``).
+observed; ``certified``, ``explorable``, ``excluded``, ``route``, ``trajectory``, ``position``,
+``blind_region``).
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch, Rectangle
 
-from blind_planner.abstraction.document import CERTIFIED, EXCLUDED
+from blind_planner.abstraction.document import CERTIFIED, EXCLUDED, EXPLORABLE
 from blind_planner.geometry.boxes import facet_axis_side
 from blind_planner.views.run_folder import RunData, RunFolderError, load_run
 
@@ -33,6 +35,7 @@ OBSERVED_COLOR = "#ffffff"
 TILE_EDGE = "#5f5f5f"
 CERTIFIED_COLOR = "#1f4fd1"   # blue
 EXCLUDED_COLOR = "#d62728"    # red
+EXPLORABLE_COLOR = "#ff8c1a"  # orange
 ROUTE_COLOR = "red"
 TRAJECTORY_COLOR = "black"
 FORMATS = (".png", ".svg", ".pdf")
@@ -161,7 +164,7 @@ def draw_panel(ax, run: RunData, t_s: float, title: str,
                 role, color = "observed", OBSERVED_COLOR
             ax.add_patch(Rectangle(tuple(lo), *(hi - lo), facecolor=color, edgecolor=TILE_EDGE, linewidth=0.6,
                                    gid=f"tile:{role}:{tile['id']}", zorder=1))
-        for label, color in ((CERTIFIED, CERTIFIED_COLOR), (EXCLUDED, EXCLUDED_COLOR)):
+        for label, color in ((CERTIFIED, CERTIFIED_COLOR), (EXPLORABLE, EXPLORABLE_COLOR), (EXCLUDED, EXCLUDED_COLOR)):
             tails, vecs = _arrows(tiles, label)
             if len(tails):
                 ax.quiver(tails[:, 0], tails[:, 1], vecs[:, 0], vecs[:, 1], color=color, angles="xy",
@@ -206,6 +209,7 @@ def _legend_handles() -> list:
             Patch(facecolor=TARGET_COLOR, edgecolor=TILE_EDGE, label="target tile"),
             Patch(facecolor=BLIND_COLOR, edgecolor=TILE_EDGE, label="blind tile"),
             Line2D([], [], color=CERTIFIED_COLOR, marker=">", label="certified facet"),
+            Line2D([], [], color=EXPLORABLE_COLOR, marker=">", label="explorable facet"),
             Line2D([], [], color=EXCLUDED_COLOR, marker=">", label="excluded facet"),
             Line2D([], [], color=ROUTE_COLOR, linewidth=2.2, label="policy route"),
             Line2D([], [], color=TRAJECTORY_COLOR, linewidth=1.5, label="trajectory")]
