@@ -12,7 +12,7 @@ DEMO_OUT ?= runs/case_study
 UPHILL_OUT ?= runs/uphill
 PYTEST_ARGS ?=
 
-.PHONY: venv demo test lint clean reliability bench
+.PHONY: venv demo test test-long lint clean reliability bench
 
 venv: $(VENV)/.package-stamp
 
@@ -48,6 +48,12 @@ lint: venv
 
 test: venv lint
 	$(PY) -m pytest -q $(PYTEST_ARGS)
+
+# The slow versions of tests that make test runs on a subset (BLIND_PLANNER_LONG=1): the lambda flip of
+# config/lambda_flip.yaml over risk seeds 0-9 x n_samples 2000, 10000 x refit false, true (80 closed loops,
+# about 15 minutes; make test flies seeds 0 and 1).
+test-long: venv
+	BLIND_PLANNER_LONG=1 $(PY) -m pytest -q test/test_lambda_flip.py $(PYTEST_ARGS)
 
 # Every fault and bad input tried, with case counts, outcomes and the loss / shutdown figures over
 # seeds -> docs/RELIABILITY.md (slow: the end-to-end tests 20 times in a row alone take about an hour on 2 cores; not part of make test).

@@ -68,6 +68,26 @@ def test_summary_counts_successes_failures_and_ratios():
     assert s["300"]["runs"] == 0 and s["300"]["success_rate"] is None
 
 
+def test_lambda_comparison_classifies_how_the_route_changes():
+    def row(sid, lam, result, blind, trav):
+        return {"scenario_id": sid, "lambda": lam, "result": result, "blind_time_s": blind,
+                "traversal_time_s": trav}
+    rows = [row("a", 1.0, "succeeded", 1.5, 5.0), row("a", 300.0, "succeeded", 0.0, 9.0),    # the paper's flip
+            row("b", 1.0, "succeeded", 1.5, 5.0), row("b", 300.0, "succeeded", 0.5, 9.0),    # less blind, slower
+            row("c", 1.0, "succeeded", 0.0, 7.0), row("c", 300.0, "succeeded", 0.0, 7.0),    # same
+            row("d", 1.0, "succeeded", 0.0, 7.0), row("d", 300.0, "succeeded", 0.0, 6.0),    # other (faster)
+            row("e", 1.0, "succeeded", 1.0, 5.0), row("e", 300.0, "succeeded", 0.0, 4.0),    # not blind and faster
+            row("f", 1.0, "succeeded", 1.0, 5.0), row("f", 300.0, "failed_no_policy", None, None),
+            row("g", 1.0, "timeout", None, None), row("g", 300.0, "timeout", None, None),
+            row("h", 1.0, "succeeded", 1.0, 5.0)]                                            # one lambda only
+    c = sf.lambda_comparison(rows, 1.0, 300.0)
+    assert c["counts"] == {"flip": 1, "less_blind_slower": 1, "same": 1, "other": 2, "one_failed": 1}
+    assert c["flip"] == {"a": {"1": [1.5, 5.0], "300": [0.0, 9.0]}}
+    assert set(c["other"]) == {"d", "e"} and c["one_failed"] == {"f": {"1": "succeeded", "300": "failed_no_policy"}}
+    assert "flip 1" in sf.format_summary({"lambda_comparison": c}) and "flip: a" in sf.format_summary(
+        {"lambda_comparison": c})
+
+
 def test_a_tiny_family_runs_end_to_end(tmp_path, capsys):
     out = tmp_path / "fam"
     rc = sf.main(["--base", str(BASE), "--count", "2", "--seed", "0", "--out", str(out), "--lambdas", "1",
@@ -85,6 +105,7 @@ def test_a_tiny_family_runs_end_to_end(tmp_path, capsys):
             assert float(r["ratio"]) == pytest.approx(float(r["traversal_time_s"]) / float(r["oracle_time_bound_s"]),
                                                       rel=1e-2)
             assert float(r["traversal_time_s"]) >= float(r["oracle_time_bound_s"])
+            assert float(r["blind_time_s"]) >= 0 and float(r["blind_tiles_entered"]) >= 0
     summary = json.loads((out / "family.json").read_text())["summary"]
     assert summary["1"]["runs"] == 2
     assert summary["1"]["successes"] == sum(r["result"] == "succeeded" for r in rows)

@@ -51,7 +51,12 @@ from blind_planner.geometry.boxes import Box
 from blind_planner.geometry.partition import Partition, entry_facet_index
 from blind_planner.models.affine import AffineModel, ModelSet, lipschitz_radii, predicted_model_set
 from blind_planner.models.identification import IdentificationError
-from blind_planner.models.prediction_error import PredictionError, cross_tile_prediction_error, inflated_model_set
+from blind_planner.models.prediction_error import (
+    PredictionError,
+    cross_tile_prediction_error,
+    inflated_model_set,
+    radius_law,
+)
 from blind_planner.reach import edge_weights
 from blind_planner.reach import facet as reachability
 from blind_planner.reach import predicted as predicted_reachability
@@ -211,6 +216,9 @@ class AbstractionBuilder:
         #: identified: blind tiles' Theta inflated by the identification error and the within-tile remainder
         #: (docs/ARCHITECTURE.md §4.7 "Theta from identified models") | none: the paper's radii alone
         self.inflate_theta = rk["theta_inflation"] == "identified"
+        #: empirical: the blind rollouts sample Theta with the law of the cross-tile errors (§4.7 "Sampling
+        #: Theta", ModelSet.radius_law) | uniform: over the set
+        self.empirical_sampling = rk["theta_sampling"] == "empirical"
         #: the cross-tile prediction error of the identified models, measured at the last full build
         self._prediction_error = PredictionError()
         #: nominal-model method of the blind facets (blind.nominal_model.METHODS; "alternating_reference"
@@ -594,8 +602,9 @@ class AbstractionBuilder:
         c = theta.center
         arrays = (box.lo, box.hi, c.A, c.B, c.c, c.x_ref, self.input_box.lo, self.input_box.hi,
                   np.array([theta.eps_A, theta.eps_B, theta.eps_c, self.side_margin, self.blind_exit_margin, self.dt],
-                           dtype=float))
+                           dtype=float), np.asarray(theta.radius_law, dtype=float))
         head = repr((int(tile_id), int(k), self.blind_method, self.estimator, self.n_samples, self.risk_seed,
+                     len(theta.radius_law),
                      self.robust_schedule, *self._blind_time_rule()))
         if entry is not None:
             head += repr(("entry", int(entry), exit_probability_spread()))
@@ -715,7 +724,9 @@ class AbstractionBuilder:
         re-centred with the paper's Lipschitz radii (eq. dynamicsBounds), inflated with
         ``risk.theta_inflation: identified`` by the cross-tile prediction error of the last full build, the
         reference's noisy-fit error bound and the tile's within-tile remainder
-        (:func:`~blind_planner.models.prediction_error.inflated_model_set`). None without an identified tile."""
+        (:func:`~blind_planner.models.prediction_error.inflated_model_set`); with ``risk.theta_sampling:
+        empirical`` it carries the rollouts' law (:func:`~blind_planner.models.prediction_error.radius_law`).
+        None without an identified tile."""
         box = self.partition.box(tile_id)
         near = self.nearest_identified(box.center) if near is None else near
         if near is None:
@@ -727,7 +738,10 @@ class AbstractionBuilder:
         err = self.errors.get(ref_id)
         fit_radii = err.radii() if err is not None else (0.0, 0.0)
         distance = float(np.linalg.norm(ref_model.x_ref - box.center))
-        return inflated_model_set(theta, box, distance, self._prediction_error, self.L_df, self.L_g, fit_radii)
+        theta = inflated_model_set(theta, box, distance, self._prediction_error, self.L_df, self.L_g, fit_radii)
+        if self.empirical_sampling:
+            theta = dataclasses.replace(theta, radius_law=radius_law(self._prediction_error))
+        return theta
 
     def _blind_time_rule(self) -> tuple[str, float]:
         """``(risk.blind_time, risk.time_quantile)``: which time is a blind action's cost T (§4.7)."""
@@ -760,9 +774,19 @@ INFLATION_REFRESH = 0.1
 INFLATION_REFRESH_TOL = 1e-3
 
 
+#: A cached blind result stays while no point of the new radius law (a fraction of the radii) moved by more than this.
+LAW_REFRESH = 0.1
+
+
 def _radii_cover(cached: ModelSet | None, theta: ModelSet) -> bool:
-    """True when ``theta``'s radii exceed the ``cached`` Theta's by at most INFLATION_REFRESH."""
+    """True when ``theta``'s radii exceed the ``cached`` Theta's by at most INFLATION_REFRESH and its
+    radius law (§4.7 "Sampling Theta") is the cached one's within LAW_REFRESH (both uniform, or laws of
+    equal length whose points moved at most that much)."""
     if cached is None:
+        return False
+    old_law, new_law = cached.radius_law, theta.radius_law
+    if bool(old_law) != bool(new_law) or len(old_law) != len(new_law) or (
+            new_law and float(np.max(np.abs(np.subtract(new_law, old_law)))) > LAW_REFRESH):
         return False
     return all(new <= old * (1 + INFLATION_REFRESH) + INFLATION_REFRESH_TOL
                for old, new in ((cached.eps_A, theta.eps_A), (cached.eps_B, theta.eps_B), (cached.eps_c, theta.eps_c)))

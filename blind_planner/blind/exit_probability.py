@@ -10,13 +10,15 @@ Two estimators, both returning :class:`ExitProbabilities`:
   a blind tile is crossed open loop, which the paper's sets do not describe).
 
 Sampling: Theta is a product of Frobenius balls; each ball (dimension d) is sampled uniformly as
-``centre + eps * U^(1/d) * g / ||g||`` with ``g`` standard normal and ``U`` uniform on [0, 1].
+``centre + eps * U^(1/d) * g / ||g||`` with ``g`` standard normal and ``U`` uniform on [0, 1]; with a
+``radius_law`` (docs/ARCHITECTURE.md §4.7 "Sampling Theta") every ball of a sample is at
+``centre + q eps g / ||g||`` instead, one ``q`` per sample drawn from the law.
 All randomness comes from ``np.random.default_rng(seed)``.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import partial
 
 import numpy as np
@@ -129,14 +131,30 @@ def _ball(rng: np.random.Generator, n_samples: int, center: np.ndarray, eps: flo
     return center[None] + (g * r[:, None]).reshape(n_samples, *shape)
 
 
+def _shell(rng: np.random.Generator, center: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """One point per entry of ``radii`` ``(N,)``, uniform in direction at that Frobenius distance from ``center``."""
+    n_samples, shape = radii.shape[0], center.shape
+    g = rng.standard_normal((n_samples, int(np.prod(shape))))
+    g /= np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-300)
+    return center[None] + (g * radii[:, None]).reshape(n_samples, *shape)
+
+
 def sample_model_set(theta: ModelSet, n_samples: int, seed=0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Uniform samples of Theta: ``A`` ``(N, n, n)``, ``B`` ``(N, n, m)``, ``c`` ``(N, n)`` (about
-    ``theta.center.x_ref``). ``seed`` is an int or a ``np.random.Generator``. A, B, c are drawn in
-    that order."""
+    """Samples of Theta: ``A`` ``(N, n, n)``, ``B`` ``(N, n, m)``, ``c`` ``(N, n)`` (about
+    ``theta.center.x_ref``). Uniform over the set, or with ``theta.radius_law`` at a fraction ``q`` of
+    every radius (``q`` from the law, one per sample; directions uniform). ``seed`` is an int or a
+    ``np.random.Generator``. A, B, c are drawn in that order (after the fractions)."""
     if n_samples <= 0:
         raise ValueError(f"n_samples: must be > 0, got {n_samples}")
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     c0 = theta.center
+    if theta.radius_law:
+        law = np.asarray(theta.radius_law, dtype=float)
+        if law.ndim != 1 or np.any(~np.isfinite(law)) or np.any(law < 0) or np.any(law > 1):
+            raise ValueError(f"radius_law: fractions in [0, 1] expected, got {theta.radius_law!r}")
+        q = law[rng.integers(0, law.size, n_samples)]
+        return (_shell(rng, c0.A, q * float(theta.eps_A)), _shell(rng, c0.B, q * float(theta.eps_B)),
+                _shell(rng, c0.c, q * float(theta.eps_c)))
     A = _ball(rng, n_samples, c0.A, float(theta.eps_A))
     B = _ball(rng, n_samples, c0.B, float(theta.eps_B))
     c = _ball(rng, n_samples, c0.c, float(theta.eps_c))
@@ -176,9 +194,10 @@ def paper_exit_probabilities(
     sample is certified for any facet (sum 0). docs/ARCHITECTURE.md §9.6: unintended ``raw`` are nearly 0 by
     construction, so this hands all the uncertified mass to the intended facet; kept as the
     comparison baseline. ``ci_halfwidth`` is the Wilson half-width of ``raw`` scaled by the same
-    factor (the sum is treated as fixed).
+    factor (the sum is treated as fixed). Always uniform over Theta (a volume ratio), whatever its
+    ``radius_law``.
     """
-    A, B, c = sample_model_set(theta, n_samples, seed)
+    A, B, c = sample_model_set(replace(theta, radius_law=()), n_samples, seed)
     member = reach_membership(box, vertex_inputs, A, B, c, theta.center.x_ref)
     counts = member.sum(axis=0)
     raw = counts / n_samples

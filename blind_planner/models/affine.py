@@ -114,6 +114,12 @@ class ModelSet:
     eps_A: float
     eps_B: float
     eps_c: float
+    #: Monte-Carlo law over Theta (docs/ARCHITECTURE.md §4.7 "Sampling Theta"): empty, uniform over the
+    #: set (its volume measure, the paper's); else every sampled model lies at a fraction ``q`` of each
+    #: radius from the centre, ``q`` drawn from these values (``risk.theta_sampling: empirical``). The
+    #: law weighs models for the exit probabilities and times; it never changes what Theta certifies.
+    #: Not part of ``to_dict`` (a sampling choice, not part of the set).
+    radius_law: tuple[float, ...] = ()
 
     def to_dict(self) -> dict:
         return {"center": self.center.to_dict(), "eps_A": self.eps_A, "eps_B": self.eps_B, "eps_c": self.eps_c}

@@ -20,12 +20,17 @@ predicted over (0.15 1/s in ``A`` and 0.06-0.08 m/s in ``c`` on the case study, 
   models stand for a nonlinear field over the whole tile.
 
 :func:`inflated_model_set` applies both (and a noisy fit's own error bound) to a predicted Theta.
+
+The same pairs say how much of such a bound the real error uses (``PredictionError.usage``: per
+ordered pair and input, the ratio of the residual to ``L_g d ||u|| + 1/2 L_df d^2 + e_A d``, in [0, 1]);
+:func:`radius_law` turns them into the Monte-Carlo law over Theta of ``risk.theta_sampling:
+empirical`` (docs/ARCHITECTURE.md §4.7 "Sampling Theta").
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -41,18 +46,25 @@ class PredictionError:
     e_0: float = 0.0
     e_A: float = 0.0
     n_pairs: int = 0
+    #: per ordered pair and input (``u = 0``, then the input box's vertices), the fraction of the bound
+    #: ``L_g d ||u|| + 1/2 L_df d^2 + e(d)`` its residual uses, in pair order; empty below two models
+    usage: tuple[float, ...] = field(default=(), compare=False)
 
     def at(self, distance: float) -> float:
         """``e_0 + e_A * distance`` (m/s)."""
         return float(self.e_0 + self.e_A * float(distance))
 
     def to_dict(self) -> dict:
-        return {"e_0": float(self.e_0), "e_A": float(self.e_A), "n_pairs": int(self.n_pairs)}
+        usage = np.asarray(self.usage, dtype=float)
+        return {"e_0": float(self.e_0), "e_A": float(self.e_A), "n_pairs": int(self.n_pairs),
+                "usage_median": float(np.median(usage)) if usage.size else None}
 
 
-def pair_excess(source: AffineModel, target: AffineModel, L_df: float, L_g: float, input_box: Box) -> float:
-    """Largest residual (m/s) of predicting ``target``'s velocity at its centre from ``source``,
-    beyond ``1/2 L_df d^2 + L_g d ||u||``, over the vertices of ``input_box`` and ``u = 0``."""
+def _pair_residuals(source: AffineModel, target: AffineModel, L_df: float, L_g: float,
+                    input_box: Box) -> tuple[np.ndarray, np.ndarray, float]:
+    """``(residual, allowed, d)``: per input (``u = 0`` and the vertices of ``input_box``), the residual
+    (m/s) of predicting ``target``'s velocity at its centre from ``source`` and the Lipschitz allowance
+    ``1/2 L_df d^2 + L_g d ||u||``; ``d`` the distance of the centres (m)."""
     d_vec = np.asarray(target.x_ref, dtype=float) - np.asarray(source.x_ref, dtype=float)
     d = float(np.linalg.norm(d_vec))
     inputs = np.vstack([np.zeros(input_box.n), input_box.vertices])   # (K, m)
@@ -60,6 +72,13 @@ def pair_excess(source: AffineModel, target: AffineModel, L_df: float, L_g: floa
     identified = inputs @ target.B.T + target.c
     residual = np.linalg.norm(identified - predicted, axis=1)
     allowed = 0.5 * L_df * d * d + L_g * d * np.linalg.norm(inputs, axis=1)
+    return residual, allowed, d
+
+
+def pair_excess(source: AffineModel, target: AffineModel, L_df: float, L_g: float, input_box: Box) -> float:
+    """Largest residual (m/s) of predicting ``target``'s velocity at its centre from ``source``,
+    beyond ``1/2 L_df d^2 + L_g d ||u||``, over the vertices of ``input_box`` and ``u = 0``."""
+    residual, allowed, _ = _pair_residuals(source, target, L_df, L_g, input_box)
     return float(max(0.0, np.max(residual - allowed)))
 
 
@@ -71,13 +90,37 @@ def cross_tile_prediction_error(models: Mapping[int, AffineModel], L_df: float, 
     grows with the distances blind tiles are predicted over (further than neighbouring tiles). Zero
     with fewer than two models."""
     items = sorted(models.items())
-    per_metre = []
+    pairs = []
     for i, (_, src) in enumerate(items):
         for j, (_, dst) in enumerate(items):
-            d = float(np.linalg.norm(np.asarray(dst.x_ref) - np.asarray(src.x_ref)))
-            if i != j and d > 0:
-                per_metre.append(pair_excess(src, dst, L_df, L_g, input_box) / d)
-    return PredictionError(0.0, max(per_metre, default=0.0), len(per_metre))
+            if i != j:
+                residual, allowed, d = _pair_residuals(src, dst, L_df, L_g, input_box)
+                if d > 0:
+                    pairs.append((residual, allowed, d))
+    e_A = max((max(0.0, float(np.max(r - a))) / d for r, a, d in pairs), default=0.0)
+    usage = []
+    for r, a, d in pairs:
+        bound = a + e_A * d
+        ratio = np.where(bound > 0, r / np.where(bound > 0, bound, 1.0), np.where(r > 0, 1.0, 0.0))
+        usage.extend(float(v) for v in np.minimum(1.0, ratio))
+    return PredictionError(0.0, e_A, len(pairs), tuple(usage))
+
+
+#: Points of :func:`radius_law` (midpoint quantiles of the usage) and their rounding (fraction).
+RADIUS_LAW_POINTS = 20
+RADIUS_LAW_STEP = 0.01
+
+
+def radius_law(error: PredictionError) -> tuple[float, ...]:
+    """The Monte-Carlo law over Theta of ``risk.theta_sampling: empirical`` (docs/ARCHITECTURE.md §4.7
+    "Sampling Theta"): the :data:`RADIUS_LAW_POINTS` midpoint quantiles of ``error.usage``, rounded up
+    to :data:`RADIUS_LAW_STEP`, so that a model is drawn as far out in its blind tile's Theta as the
+    identified tiles' errors reach in theirs. Empty (uniform sampling) below two identified tiles."""
+    if not error.usage:
+        return ()
+    probs = (np.arange(RADIUS_LAW_POINTS) + 0.5) / RADIUS_LAW_POINTS
+    q = np.quantile(np.asarray(error.usage, dtype=float), probs)
+    return tuple(float(v) for v in np.clip(np.ceil(q / RADIUS_LAW_STEP - 1e-9) * RADIUS_LAW_STEP, 0.0, 1.0))
 
 
 def inflated_model_set(theta: ModelSet, box: Box, distance: float, error: PredictionError,
@@ -98,4 +141,4 @@ def inflated_model_set(theta: ModelSet, box: Box, distance: float, error: Predic
                     float(theta.eps_c + error.at(distance) + eps_c_fit + 0.5 * L_df * r * r))
 
 
-__all__ = ["PredictionError", "cross_tile_prediction_error", "inflated_model_set", "pair_excess"]
+__all__ = ["PredictionError", "cross_tile_prediction_error", "inflated_model_set", "pair_excess", "radius_law"]

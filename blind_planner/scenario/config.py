@@ -59,6 +59,10 @@ DEFAULTS: dict[str, Any] = {
         # noisy fit's own error bound and the tile's within-tile remainder) | none (paper eq. dynamicsBounds
         # alone, exact only for exact linearisations).
         "theta_inflation": "identified",
+        # Monte-Carlo law over Theta for the blind rollouts (docs/ARCHITECTURE.md §4.7 "Sampling Theta"):
+        # uniform (over the set, the paper's measure) | empirical (each sampled model as far out in its
+        # Theta as the identified tiles' cross-tile errors reach in theirs; needs theta_inflation identified).
+        "theta_sampling": "uniform",
         "n_samples": 10000,
         "failure_cost": 1000.0,
         # Base seed of the blind-tile Monte Carlo; each (tile, facet) gets its own stream
@@ -146,6 +150,7 @@ _ENUMS = {
     "exploration.uncertified_facets": ("explore", "exclude"),
     "risk.entry_outcomes": ("conditioned", "pooled"),
     "risk.theta_inflation": ("identified", "none"),
+    "risk.theta_sampling": ("uniform", "empirical"),
     "risk.cost_model": ("recovery", "paper"),
     "risk.schedule": ("robust", "paper"),
     "risk.blind_time": ("mean", "quantile", "margin"),
@@ -335,6 +340,9 @@ def validate(raw: Any, source: str = "") -> dict:
     rk = sc.get("risk")
     if isinstance(rk, dict) and rk.get("entry_outcomes", "") is None:   # the documented default (DEFAULTS)
         rk["entry_outcomes"] = "pooled" if rk.get("estimator") == "paper" else "conditioned"
+    if isinstance(rk, dict) and rk.get("theta_sampling") == "empirical" and rk.get("theta_inflation") == "none":
+        problems.append(("risk.theta_sampling", "empirical needs risk.theta_inflation: identified (its law comes "
+                                                "from the cross-tile prediction errors), got theta_inflation none"))
     check(_POSITIVE, lambda v: _is_number(v) and v > 0, "must be a positive number")
     check(_NON_NEGATIVE, lambda v: _is_number(v) and v >= 0, "must be a non-negative number")
     check(_INTEGERS, lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0,

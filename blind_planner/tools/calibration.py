@@ -574,9 +574,11 @@ def plot_reliability(path: Path, summary: dict, title: str) -> None:
 
 
 def _bins_md(table: list[dict]) -> list[str]:
-    lines = ["| bin | traversals | mean predicted | observed frequency | abs gap |", "|---|---|---|---|---|"]
+    lines = ["| bin | traversals | mean predicted | observed frequency | abs gap (beyond the target: which way) |",
+             "|---|---|---|---|---|"]
     for r in table:
-        mark = "" if r["count"] < MIN_BIN_COUNT else (" (ok)" if r["gap"] <= TARGET_GAP + 1e-12 else " (over)")
+        side = "over-predicted" if r["mean_predicted"] > r["observed"] else "under-predicted"
+        mark = "" if r["count"] < MIN_BIN_COUNT else (" (ok)" if r["gap"] <= TARGET_GAP + 1e-12 else f" ({side})")
         lines.append(f"| [{r['lo']:.1f}, {r['hi']:.1f}{']' if r['bin'] == N_BINS - 1 else ')'} | {r['count']} | "
                      f"{r['mean_predicted']:.4f} | {r['observed']:.4f} | {r['gap']:.4f}{mark} |")
     return lines

@@ -21,8 +21,9 @@ docs/ARCHITECTURE.md §7.5; issue 11 item 6):
 3. **Runs**: :func:`blind_planner.run.in_process.run_closed_loop` for every scenario and every lambda
    (``--jobs`` processes; 1 runs in this process), one row each in ``DIR/family.csv`` written as the runs
    end, and a summary (success rate per lambda, failure reasons, median ratio of traversal time to the
-   oracle bound) printed and written to ``DIR/family.json``. ``DIR/scenarios.json`` holds the generated
-   scenarios with their oracle figures as soon as they are known.
+   oracle bound) printed and written to ``DIR/family.json``, with two lambdas also how the route changes
+   between them (:func:`lambda_comparison`: blind time and traversal time per scenario).
+   ``DIR/scenarios.json`` holds the generated scenarios with their oracle figures as soon as they are known.
 """
 
 from __future__ import annotations
@@ -73,8 +74,11 @@ BOX_MARGIN = 1.0
 MAX_ATTEMPTS = 400
 DIRECTIONS = ("against", "with")
 CSV_COLUMNS = ("scenario_id", "direction", "start", "target", "blind_box", "lambda", "result", "failure_reason",
-               "traversal_time_s", "oracle_time_bound_s", "ratio", "oracle_path_time_bound_s", "sim_time_s",
-               "wall_time_s")
+               "traversal_time_s", "blind_time_s", "blind_tiles_entered", "unintended_transitions",
+               "oracle_time_bound_s", "ratio", "oracle_path_time_bound_s", "sim_time_s", "wall_time_s")
+#: Numeric columns of family.csv (read back as floats).
+NUMERIC_COLUMNS = ("lambda", "traversal_time_s", "blind_time_s", "blind_tiles_entered", "unintended_transitions",
+                   "oracle_time_bound_s", "ratio", "oracle_path_time_bound_s", "sim_time_s", "wall_time_s")
 
 
 @dataclass(frozen=True)
@@ -209,6 +213,8 @@ def _run_one(raw: dict, lam: float, folder: str | None = None) -> dict:
     scenario = Scenario.from_dict(raw, [f"risk.lambda={lam!r}"])
     m = run_to_folder(scenario, folder).metrics if folder is not None else run_closed_loop(scenario).metrics
     return {"result": m["result"], "failure_reason": m["failure_reason"], "traversal_time_s": m["traversal_time_s"],
+            "blind_time_s": m.get("blind_time_s"), "blind_tiles_entered": m.get("blind_tiles_entered"),
+            "unintended_transitions": m.get("unintended_transitions"),
             "sim_time_s": m.get("sim_time_s"), "wall_time_s": round(time.perf_counter() - wall0, 2)}
 
 
@@ -219,6 +225,8 @@ def table_row(member: FamilyScenario, lam: float, run: dict) -> dict:
     return {"scenario_id": member.scenario_id, "direction": member.direction, "start": json.dumps(member.start),
             "target": json.dumps(member.target), "blind_box": json.dumps(member.blind_box), "lambda": lam,
             "result": run["result"], "failure_reason": run["failure_reason"] or "", "traversal_time_s": trav,
+            "blind_time_s": run.get("blind_time_s"), "blind_tiles_entered": run.get("blind_tiles_entered"),
+            "unintended_transitions": run.get("unintended_transitions"),
             "oracle_time_bound_s": round(member.oracle_time_bound_s, 4),
             "ratio": None if ratio is None else round(ratio, 3),
             "oracle_path_time_bound_s": round(member.oracle_path_time_bound_s, 4),
@@ -250,6 +258,42 @@ def summarize(rows: list[dict], lambdas: list[float]) -> dict:
     return out
 
 
+def lambda_comparison(rows: list[dict], low: float, high: float) -> dict:
+    """How the route changes from ``risk.lambda = low`` to ``high`` per scenario (issue 14 item 6).
+
+    Over the scenarios flown at both lambdas and successful at both: ``flip`` (``low`` enters the blind
+    region, ``high`` does not and takes longer: the paper's trade), ``less_blind_slower`` (``high`` spends
+    less time blind and takes longer, but still enters), ``same`` (equal blind time and traversal time),
+    ``other`` (any other change: e.g. ``high`` more blind or faster); and the scenarios where only one
+    lambda succeeded. Each class lists its scenario ids with ``(blind s, traversal s)`` at ``low``, ``high``.
+    """
+    by_id: dict[str, dict[float, dict]] = {}
+    for r in rows:
+        by_id.setdefault(r["scenario_id"], {})[float(r["lambda"])] = r
+    out: dict[str, dict] = {k: {} for k in ("flip", "less_blind_slower", "same", "other", "one_failed")}
+    for sid, runs in sorted(by_id.items()):
+        if low not in runs or high not in runs:
+            continue
+        a, b = runs[low], runs[high]
+        if (a["result"] == "succeeded") != (b["result"] == "succeeded"):
+            out["one_failed"][sid] = {f"{low:g}": a["result"], f"{high:g}": b["result"]}
+            continue
+        if a["result"] != "succeeded":
+            continue
+        blind_a, blind_b = float(a["blind_time_s"] or 0.0), float(b["blind_time_s"] or 0.0)
+        trav_a, trav_b = float(a["traversal_time_s"]), float(b["traversal_time_s"])
+        if blind_a == blind_b and trav_a == trav_b:
+            kind = "same"
+        elif blind_a > 0 and blind_b == 0 and trav_b > trav_a:
+            kind = "flip"
+        elif blind_b < blind_a and trav_b > trav_a:
+            kind = "less_blind_slower"
+        else:
+            kind = "other"
+        out[kind][sid] = {f"{low:g}": [blind_a, trav_a], f"{high:g}": [blind_b, trav_b]}
+    return {"low": low, "high": high, "counts": {k: len(v) for k, v in out.items()}, **out}
+
+
 def _median(values: list[float]) -> float | None:
     return float(statistics.median(values)) if values else None
 
@@ -258,6 +302,11 @@ def format_summary(summary: dict) -> str:
     """The stdout table of :func:`summarize`."""
     lines = []
     for lam, s in summary.items():
+        if lam == "lambda_comparison":
+            lines.append(f"lambda {s['low']:g} -> {s['high']:g} (scenarios successful at both): "
+                         + ", ".join(f"{k} {n}" for k, n in s["counts"].items())
+                         + "".join(f"; {k}: {', '.join(s[k])}" for k in ("flip", "less_blind_slower") if s[k]))
+            continue
         rate = "n/a" if s["success_rate"] is None else f"{100 * s['success_rate']:.0f} %"
         med = "n/a" if s["median_ratio"] is None else f"{s['median_ratio']:.2f}"
         lines.append(f"lambda {lam}: {s['successes']}/{s['runs']} succeeded ({rate}), median traversal / oracle "
@@ -319,9 +368,8 @@ def read_rows(path: Path) -> list[dict]:
     with path.open(newline="") as fh:
         rows = list(csv.DictReader(fh))
     for r in rows:
-        for key in ("lambda", "traversal_time_s", "oracle_time_bound_s", "ratio", "oracle_path_time_bound_s",
-                    "sim_time_s", "wall_time_s"):
-            r[key] = num(r[key])
+        for key in NUMERIC_COLUMNS:
+            r[key] = num(r.get(key, ""))   # a table written before a column existed reads it as None
     return rows
 
 
@@ -331,7 +379,10 @@ def resummarize(out: Path) -> dict:
     lambdas = list(dict.fromkeys(r["lambda"] for r in rows))
     path = out / "family.json"
     doc = json.loads(path.read_text()) if path.exists() else {}
-    doc.update(summary=summarize(rows, lambdas), runs_in_table=len(rows))
+    summary = summarize(rows, lambdas)
+    if len(lambdas) >= 2:
+        summary["lambda_comparison"] = lambda_comparison(rows, min(lambdas), max(lambdas))
+    doc.update(summary=summary, runs_in_table=len(rows))
     write_json_atomic(path, doc)
     return doc["summary"]
 
@@ -400,6 +451,8 @@ def main(argv=None) -> int:
         family = [m for m in family if m.scenario_id in set(args.only)]
     rows = run_family(family, args.lambdas, out, args.jobs, log, folders=args.folders)
     summary = summarize(rows, args.lambdas)
+    if len(args.lambdas) >= 2:
+        summary["lambda_comparison"] = lambda_comparison(rows, min(args.lambdas), max(args.lambdas))
     write_json_atomic(out / "family.json", {
         "base": str(args.base), "overrides": args.overrides, "count": args.count, "seed": args.seed,
         "lambdas": args.lambdas, "only": args.only, "oracle_partition": args.partition, "refused_candidates": refused,
