@@ -127,14 +127,14 @@ def test_seen_inside_a_blind_tile_uses_the_nominal_reach_law(oracle_world):
 
 
 def test_first_blind_tile_falls_back_to_the_policy_successor(oracle_world):
-    from blind_planner.cores.blind_route import first_blind_tile
+    from blind_planner.cores.blind_route import first_blind_step
 
     s, a, p = oracle_world
     first = next(i for i, t in enumerate(p.route) if a.tiles[t].blind)
     last_obs = p.route[first - 1]
     inside_observed = a.tiles[last_obs].box.center          # a prediction that is still in sight
-    assert first_blind_tile(inside_observed, a, p, last_obs) == p.route[first]
-    assert first_blind_tile(a.tiles[p.route[first]].box.center, a, p) == p.route[first]
+    assert first_blind_step(inside_observed, a, p, last_obs)[0] == p.route[first]
+    assert first_blind_step(a.tiles[p.route[first]].box.center, a, p)[0] == p.route[first]
 
 
 def test_final_approach_follows_the_policys_goal(oracle_world):

@@ -604,7 +604,6 @@ class AbstractionBuilder:
                   np.array([theta.eps_A, theta.eps_B, theta.eps_c, self.side_margin, self.blind_exit_margin, self.dt],
                            dtype=float), np.asarray(theta.radius_law, dtype=float))
         head = repr((int(tile_id), int(k), self.blind_method, self.estimator, self.n_samples, self.risk_seed,
-                     len(theta.radius_law),
                      self.robust_schedule, *self._blind_time_rule()))
         if entry is not None:
             head += repr(("entry", int(entry), exit_probability_spread()))
@@ -785,8 +784,7 @@ def _radii_cover(cached: ModelSet | None, theta: ModelSet) -> bool:
     if cached is None:
         return False
     old_law, new_law = cached.radius_law, theta.radius_law
-    if bool(old_law) != bool(new_law) or len(old_law) != len(new_law) or (
-            new_law and float(np.max(np.abs(np.subtract(new_law, old_law)))) > LAW_REFRESH):
+    if len(old_law) != len(new_law) or (new_law and float(np.max(np.abs(np.subtract(new_law, old_law)))) > LAW_REFRESH):
         return False
     return all(new <= old * (1 + INFLATION_REFRESH) + INFLATION_REFRESH_TOL
                for old, new in ((cached.eps_A, theta.eps_A), (cached.eps_B, theta.eps_B), (cached.eps_c, theta.eps_c)))

@@ -119,14 +119,19 @@ def wilson_halfwidth(counts, n: int, z: float = Z95) -> np.ndarray:
     return z / denom * np.sqrt(phat * (1.0 - phat) / n + z * z / (4.0 * n * n))
 
 
+def _unit_directions(rng: np.random.Generator, n_samples: int, d: int) -> np.ndarray:
+    """``(n_samples, d)`` directions uniform on the unit sphere (normalised standard normals)."""
+    g = rng.standard_normal((n_samples, d))
+    return g / np.linalg.norm(g, axis=1, keepdims=True)
+
+
 def _ball(rng: np.random.Generator, n_samples: int, center: np.ndarray, eps: float) -> np.ndarray:
     """``n_samples`` points uniform in the Frobenius ball of radius ``eps`` about ``center``."""
     shape = center.shape
     d = int(np.prod(shape))
     if eps == 0.0:
         return np.broadcast_to(center, (n_samples, *shape)).copy()
-    g = rng.standard_normal((n_samples, d))
-    g /= np.linalg.norm(g, axis=1, keepdims=True)
+    g = _unit_directions(rng, n_samples, d)
     r = eps * rng.random(n_samples) ** (1.0 / d)
     return center[None] + (g * r[:, None]).reshape(n_samples, *shape)
 
@@ -134,8 +139,7 @@ def _ball(rng: np.random.Generator, n_samples: int, center: np.ndarray, eps: flo
 def _shell(rng: np.random.Generator, center: np.ndarray, radii: np.ndarray) -> np.ndarray:
     """One point per entry of ``radii`` ``(N,)``, uniform in direction at that Frobenius distance from ``center``."""
     n_samples, shape = radii.shape[0], center.shape
-    g = rng.standard_normal((n_samples, int(np.prod(shape))))
-    g /= np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-300)
+    g = _unit_directions(rng, n_samples, int(np.prod(shape)))
     return center[None] + (g * radii[:, None]).reshape(n_samples, *shape)
 
 

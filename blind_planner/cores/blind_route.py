@@ -42,11 +42,6 @@ def first_blind_step(entry_state, abstraction: Abstraction, policy: Policy, last
     return None, None
 
 
-def first_blind_tile(entry_state, abstraction: Abstraction, policy: Policy, last_observed_tile=None):
-    """The blind tile of :func:`first_blind_step`."""
-    return first_blind_step(entry_state, abstraction, policy, last_observed_tile)[0]
-
-
 def recovery_blind_tile(state, abstraction: Abstraction) -> int | None:
     """The blind tile a RECOVER schedule starts in: the one containing the dead-reckoned ``state``,
     else (the state is predicted in sight, or outside every tile, yet no pose came) the blind tile

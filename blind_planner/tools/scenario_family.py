@@ -235,7 +235,8 @@ def table_row(member: FamilyScenario, lam: float, run: dict) -> dict:
 
 def summarize(rows: list[dict], lambdas: list[float]) -> dict:
     """Per lambda: runs, successes, success rate, failure reasons (result: reason), median traversal time
-    and median ratio to the oracle bound over the successes; the same split by direction."""
+    and median ratio to the oracle bound over the successes; the same split by direction. With two
+    lambdas or more also ``lambda_comparison`` of the smallest and the largest."""
     out = {}
     for lam in lambdas:
         mine = [r for r in rows if float(r["lambda"]) == float(lam)]
@@ -255,6 +256,8 @@ def summarize(rows: list[dict], lambdas: list[float]) -> dict:
                                 if r["result"] != "succeeded"},
             "median_traversal_time_s": _median(times), "median_ratio": _median(ratios),
             "max_ratio": max(ratios) if ratios else None, "by_direction": by_dir}
+    if len(lambdas) >= 2:
+        out["lambda_comparison"] = lambda_comparison(rows, float(min(lambdas)), float(max(lambdas)))
     return out
 
 
@@ -379,10 +382,7 @@ def resummarize(out: Path) -> dict:
     lambdas = list(dict.fromkeys(r["lambda"] for r in rows))
     path = out / "family.json"
     doc = json.loads(path.read_text()) if path.exists() else {}
-    summary = summarize(rows, lambdas)
-    if len(lambdas) >= 2:
-        summary["lambda_comparison"] = lambda_comparison(rows, min(lambdas), max(lambdas))
-    doc.update(summary=summary, runs_in_table=len(rows))
+    doc.update(summary=summarize(rows, lambdas), runs_in_table=len(rows))
     write_json_atomic(path, doc)
     return doc["summary"]
 
@@ -451,8 +451,6 @@ def main(argv=None) -> int:
         family = [m for m in family if m.scenario_id in set(args.only)]
     rows = run_family(family, args.lambdas, out, args.jobs, log, folders=args.folders)
     summary = summarize(rows, args.lambdas)
-    if len(args.lambdas) >= 2:
-        summary["lambda_comparison"] = lambda_comparison(rows, min(args.lambdas), max(args.lambdas))
     write_json_atomic(out / "family.json", {
         "base": str(args.base), "overrides": args.overrides, "count": args.count, "seed": args.seed,
         "lambdas": args.lambdas, "only": args.only, "oracle_partition": args.partition, "refused_candidates": refused,
