@@ -119,7 +119,7 @@ def build_blind_schedule(entry_state, abstraction: Abstraction, policy: Policy, 
     """``(OpenLoopSchedule, expected first observed tile)`` or None when no blind sequence applies.
 
     ``recover``: start in :func:`recovery_blind_tile` of ``entry_state`` (RECOVER) instead of
-    :func:`first_blind_tile` (the first blind step)."""
+    :func:`first_blind_step` (the first blind step)."""
     from blind_planner.blind.schedule import build_schedule
 
     entry_state = np.asarray(entry_state, dtype=float)
