@@ -104,7 +104,8 @@ def test_seeded_starts_across_the_workspace_mostly_stay_in_their_tile():
 
 
 @pytest.mark.parametrize("key, good", [("identification.bootstrap", ("handover", "return", "start_tile")),
-                                       ("control.final_approach", ("tile_invariant", "least_squares"))])
+                                       ("control.final_approach", ("tile_invariant", "least_squares")),
+                                       ("control.unidentified_tiles", ("identify", "cross_certified"))])
 def test_the_new_keys_are_validated(key, good):
     for value in good:
         assert Scenario.load(CASE, [f"{key}={value}"])[key] == value

@@ -76,7 +76,8 @@ def test_gate_blinded_the_controller(runs):
 #: metrics.json fields that come from the steps (not from wall clocks, processes or message counts).
 STEP_METRICS = ("success", "result", "failure_reason", "traversal_time_s", "blind_time_s", "blind_steps",
                 "blind_tiles_entered", "blind_tiles_entered_source", "blind_region_entries", "tiles_visited",
-                "replans", "identified_tiles", "dropouts", "unintended_transitions", "status_errors", "final_error_m",
+                "replans", "identified_tiles", "tiles_crossed_on_prediction", "dropouts", "unintended_transitions",
+                "status_errors", "final_error_m",
                 "final_position", "sim_time_s", "steps", "trajectory_rows")
 
 

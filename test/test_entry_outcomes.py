@@ -331,6 +331,25 @@ def test_blind_route_plays_the_entry_action(conditioned):
     assert [(leg.tile_id, leg.exit_facet) for leg in legs] == [(B1, 3)] and final == 9
 
 
+def test_blind_route_crosses_a_tile_again_through_another_facet(conditioned):
+    """An entry-conditioned policy may leave B1 east, come back from B2 and leave B1 north: (B1, entry 0)
+    and (B1, entry 1) are two SSP states, so the schedule plays three legs (it was refused as a cycle and
+    the robot held still, blind, until sight came back: family scenario 002 sat 20 s in RECOVER)."""
+    s, _, a = conditioned
+    assert any((b.facet, b.successor) == (0, B1) for b in a.tiles[B2].blind_actions)
+    pol = Policy(1, a.version, 0, WEST, {WEST: (1, B1), B1: (3, 9), B2: (3, 10)}, {}, [WEST, B1], 1.0, None, None,
+                 None, [], {(B1, 0): (1, B2), (B2, 0): (0, B1), (B1, 1): (3, 9)})
+    x = np.array([1.0 + 1e-6, 1.5])
+    legs, final = nominal_blind_legs(x, a, pol, last_observed_tile=WEST)
+    assert [(leg.tile_id, leg.exit_facet) for leg in legs] == [(B1, 1), (B2, 0), (B1, 3)] and final == 9
+    plan = build_blind_schedule(x, a, pol, s.dt, input_box=s.input_box, last_observed_tile=WEST)
+    assert plan is not None and plan[1] == 9
+    # a true cycle (the same tile through the same facet again) is still refused
+    cyc = Policy(1, a.version, 0, WEST, {WEST: (1, B1)}, {}, [WEST, B1], 1.0, None, None, None, [],
+                 {(B1, 0): (1, B2), (B2, 0): (0, B1), (B1, 1): (1, B2)})
+    assert nominal_blind_legs(x, a, cyc, last_observed_tile=WEST) == ([], None)
+
+
 def test_blind_route_enters_through_the_facet_of_the_tile_that_leads_in(conditioned):
     """The one-step prediction still lies in observed tile 1 (below B1) whose policy action leads up
     into B1, while the last observed tile on record is WEST: B1 is entered through its -x2 facet (2),

@@ -86,6 +86,44 @@ def test_drift_beyond_the_input_authority_is_infeasible_and_names_the_blocking_f
     assert tb.lower_bound_s == np.inf
 
 
+@pytest.mark.parametrize("clearance, learnable", [(0.14, False), (0.16, True)])
+def test_start_learnability_is_the_hand_computed_drift_over_m_periods(clearance, learnable):
+    # xdot = (0, -1.5) + u at 20 Hz, m = 2: two periods (0.1 s) of drift carry the robot 0.15 m downward
+    s = Scenario.from_dict(constant_drift((0.0, -1.5), 2.0, (0.5, -4.0 + clearance), (0.5, 3.0)))
+    res = oracle.start_learnability(s.dynamics(), s.workspace, s.start, float(s["control.rate_hz"]))
+    assert res.periods == 2 and res.duration_s == pytest.approx(0.1)
+    assert res.clearance_m == pytest.approx(clearance)
+    assert res.learnable is learnable
+    if learnable:
+        assert res.exit_s is None and res.drift_travel_m == pytest.approx(0.15)
+    else:   # out after clearance / 1.5 s, to the next RK4 substep
+        assert clearance / 1.5 <= res.exit_s <= clearance / 1.5 + 0.1 / (2 * oracle.DRIFT_SUBSTEPS) + 1e-12
+    rep = oracle.oracle(s, cells=20)
+    assert rep["start_learnability"]["learnable"] is learnable
+
+
+def test_the_adversary_of_start_learnability_defeats_any_first_m_inputs():
+    # The docstring's argument for m = 2: whatever the learner's inputs u0, u1, some invertible g that can
+    # hold the robot still inside the input bounds keeps the velocity along the drift >= |f| in both periods.
+    rng = np.random.default_rng(0)
+    f = np.array([-4.5, -4.5])
+    fhat = f / np.linalg.norm(f)
+    perp = np.array([-fhat[1], fhat[0]])
+    for _ in range(200):
+        u0, u1 = rng.uniform(-5, 5, size=(2, 2))
+        w = np.array([-u0[1], u0[0]])                     # orthogonal to u0 (any w if u0 = 0)
+        w = w if np.linalg.norm(w) > 1e-9 else np.array([1.0, 0.0])
+        w *= 1.0 if w @ u1 >= 0 else -1.0                  # its sign chosen once u1 is played
+        w *= 2.0 * np.linalg.norm(f) / np.linalg.norm(w)   # long enough to cancel the drift within the bounds
+        sideways = 1e-3 * np.array([-w[1], w[0]])           # the other row: small, orthogonal to w
+        g = np.outer(fhat, w) + np.outer(perp, sideways)
+        assert abs(np.linalg.det(g)) > 1e-6
+        hold = np.linalg.solve(g, -f)                      # the input that holds the robot still
+        assert np.all(np.abs(hold) <= 5.0)
+        for u in (u0, u1):
+            assert fhat @ (f + g @ u) >= np.linalg.norm(f) - 1e-9
+
+
 def test_cli_prints_json_and_the_table(tmp_path, capsys):
     path = tmp_path / "drift.yaml"
     path.write_text(yaml.safe_dump(constant_drift((1.0, 0.0), 2.0, (2.5, 0.5), (-2.5, 0.5))))
@@ -94,7 +132,7 @@ def test_cli_prints_json_and_the_table(tmp_path, capsys):
     assert rep["feasible"] is True and rep["min_time_lower_bound_s"] > 0
     assert oracle.main(["--scenario", str(path), "--cells", "40", "--set", "target=[2.5, 2.5]"]) == 0
     text = capsys.readouterr().out
-    assert "tile path: FEASIBLE" in text and "continuous minimum time >=" in text
+    assert "tile path: FEASIBLE" in text and "continuous minimum time >=" in text and "start LEARNABLE" in text
     assert oracle.main(["--scenario", str(tmp_path / "missing.yaml")]) == 2
 
 

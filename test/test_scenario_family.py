@@ -41,7 +41,7 @@ def test_every_scenario_validates_is_oracle_feasible_and_follows_the_rules(famil
         sc = Scenario.from_dict(m.raw)
         assert sc["dynamics"] == base["dynamics"] and sc["lipschitz"] == base["lipschitz"]
         rep = oracle(sc, cells=CELLS)
-        assert rep["feasible"]
+        assert rep["feasible"] and rep["start_learnability"]["learnable"]
         assert rep["min_time_lower_bound_s"] == pytest.approx(m.oracle_time_bound_s)
         start, target = np.array(m.start), np.array(m.target)
         lo, hi = np.array(m.blind_box).T
@@ -50,6 +50,18 @@ def test_every_scenario_validates_is_oracle_feasible_and_follows_the_rules(famil
         assert np.all(lo >= ws.lo + sf.BOX_MARGIN - 1e-9) and np.all(hi <= ws.hi - sf.BOX_MARGIN + 1e-9)
         assert np.allclose(np.round((lo - ws.lo) / h), (lo - ws.lo) / h)
         assert ((target - start) @ drift < 0) == (m.direction == "against")
+
+
+def test_unlearnable_starts_are_refused(monkeypatch):
+    # the first candidate starts 0.31 m above the lower wall (family scenario 016 before this screen): the
+    # drift leaves the workspace within two periods, so the slot draws again and keeps the second
+    lost = (np.array([-2.94, -7.692]), np.array([0.253, -1.905]), np.array([-1.0, -4.0]), np.array([0.0, -3.0]))
+    kept = (np.array([-2.94, -6.5]), np.array([0.253, -1.905]), np.array([-1.0, -4.0]), np.array([0.0, -3.0]))
+    draws = iter([lost, kept])
+    monkeypatch.setattr(sf, "_draw", lambda rng, ws, h: next(draws))
+    members, refused = sf.generate_family(read_yaml(BASE), 1, seed=0, cells=CELLS)
+    assert refused == {"unlearnable_start": 1}
+    assert members[0].start == [-2.94, -6.5] and members[0].attempts == 2
 
 
 def test_summary_counts_successes_failures_and_ratios():

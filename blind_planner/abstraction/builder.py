@@ -227,6 +227,8 @@ class AbstractionBuilder:
         ex = scenario["exploration"]
         self.C_u, self.beta_u, self.p_prior = float(ex["C_u"]), float(ex["beta_u"]), float(ex["p_prior"])
         self.explore_uncertified = ex["uncertified_facets"] == "explore"
+        #: control.unidentified_tiles: cross_certified: predicted certificates keep their vertex controls
+        self.cross_certified = scenario["control.unidentified_tiles"] == "cross_certified"
         self.dt = scenario.dt
 
     # ------------------------------------------------------------------ updates
@@ -371,9 +373,11 @@ class AbstractionBuilder:
         explorable = self._explorable_facets(uncertified, labels, controls) if self.explore_uncertified else 0
         stats.identified_tiles = len(ident)
         if pred:
-            lab, times = self._predicted_labels(pred)
+            lab, times, pred_controls = self._predicted_labels(pred)
             labels.update(lab)
             exit_time.update(times)
+            if self.cross_certified:   # only then may the controller play them in an unidentified tile
+                controls.update(pred_controls)
         stats.predicted_tiles = len(pred)
         # Observed actions: one per (facet, neighbour); exploration weights need the graph first.
         edges = []   # (tile, facet, neighbour, label)
@@ -507,18 +511,24 @@ class AbstractionBuilder:
         return bool(np.any(mine.size[other] > theirs.size[other] * (1 + SIZE_RTOL)))
 
     def _predicted_labels(self, tiles: list[int]):
-        """Labels and worst-case exit-time bounds of unidentified observed tiles (paper §III-A)."""
+        """Labels, worst-case exit-time bounds and vertex controls of unidentified observed tiles (paper
+        §III-A). The controls (``(2n, 2^n, m)`` per tile, NaN where a facet is not certified, or certified
+        from a reference with an identification error bound) hold for every model of the certifying Theta
+        (eq. reachableCondition): the reach law a tile can be crossed with before it is identified
+        (``control.unidentified_tiles: cross_certified``, docs/ARCHITECTURE.md §4.9)."""
         p = self.partition
         labels: dict[int, list[str]] = {}
         times: dict[int, np.ndarray] = {}
+        controls: dict[int, np.ndarray] = {}
         if not self.models:
             for t in tiles:
                 labels[t] = [UNCERTAIN] * (2 * p.n)
                 times[t] = np.full(2 * p.n, np.inf)
-            return labels, times
+            return labels, times, controls
         lo = np.array([p.box(t).lo for t in tiles])
         hi = np.array([p.box(t).hi for t in tiles])
-        refs = reachability.ModelBatch.from_models([m for _, m in sorted(self.models.items())])
+        ref_ids = sorted(self.models)
+        refs = reachability.ModelBatch.from_models([self.models[t] for t in ref_ids])
         rem = reachability.tile_remainder(lo, hi, 0.5 * (lo + hi), self.input_box, self.L_df, self.L_g)
         res = predicted_reachability.predicted_reachability(
             lo, hi, refs, self.input_box, self.L_df, self.L_g, reference=self.bounds_reference,
@@ -528,8 +538,13 @@ class AbstractionBuilder:
                  predicted_reachability.EXCLUDED: EXCLUDED}
         for i, t in enumerate(tiles):
             labels[t] = [names[int(v)] for v in res.labels[i]]
-            times[t] = np.where(res.labels[i] == predicted_reachability.CERTIFIED, tb[i], np.inf)
-        return labels, times
+            certified = res.labels[i] == predicted_reachability.CERTIFIED
+            times[t] = np.where(certified, tb[i], np.inf)
+            # controls to cross with only from a noise-free reference: a noisy one's own bound is not in
+            # the predicted Theta (docs/ARCHITECTURE.md §4.9 "Crossing on a prediction")
+            exact = np.array([r >= 0 and ref_ids[r] not in self.errors for r in res.reference[i]])
+            controls[t] = np.where((certified & exact)[:, None, None], res.vertex_controls[i], np.nan)
+        return labels, times, controls
 
     def _blind_tile(self, info: TileInfo, stats: BuildStats) -> None:
         """Nominal model, inputs, outcomes and time bound for every facet of a blind tile (paper §IV-A)."""

@@ -45,7 +45,9 @@ class ObservedAction:
     successor: int
     label: str                      # CERTIFIED, UNCERTAIN or EXPLORABLE
     cost: float                     # s (time bound) or exploration weight (paper eq. uncertainWeights)
-    vertex_controls: np.ndarray | None = None   # (2^n, m), certified facets of identified tiles
+    #: (2^n, m): certified (and explorable) facets of identified tiles; with control.unidentified_tiles:
+    #: cross_certified also the predicted certificates of unidentified tiles (docs/ARCHITECTURE.md §4.9)
+    vertex_controls: np.ndarray | None = None
 
     def to_dict(self) -> dict:
         return {"facet": self.facet, "successor": self.successor, "label": self.label, "cost": float(self.cost),

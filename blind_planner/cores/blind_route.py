@@ -84,7 +84,9 @@ def nominal_blind_legs(entry_state, abstraction: Abstraction, policy: Policy, la
     :func:`first_blind_step`, entered from its predecessor; a given ``start_tile`` (RECOVER)
     has an unknown entry). Each tile plays :func:`blind_action_of` its entry facet.
 
-    Returns ``([], None)`` when there is no blind tile to start in or no usable policy action.
+    Returns ``([], None)`` when there is no blind tile to start in, no usable policy action, or the
+    sequence comes back to a (tile, entry facet) it has played (a cycle). A tile re-entered through
+    another facet is another SSP state (docs/ARCHITECTURE.md §4.8) and is played again.
     """
     from blind_planner.blind.schedule import Leg
 
@@ -94,9 +96,9 @@ def nominal_blind_legs(entry_state, abstraction: Abstraction, policy: Policy, la
     else:
         tile, entry = start_tile, None
     legs = []
-    seen = set()
-    while tile is not None and abstraction.tiles[tile].blind and tile not in seen and len(legs) < MAX_LEGS:
-        seen.add(tile)
+    seen = set()   # (tile, entry): an entry-conditioned policy may cross a tile twice, through other facets
+    while tile is not None and abstraction.tiles[tile].blind and (tile, entry) not in seen and len(legs) < MAX_LEGS:
+        seen.add((tile, entry))
         action = blind_action_of(policy, tile, entry)
         if action is None:
             return [], None

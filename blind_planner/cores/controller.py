@@ -5,8 +5,14 @@ abstraction and policy, and the identification's excitation request, and returns
 the mode. Modes:
 
 * ``IDENTIFY`` — unidentified observed tile: play the identification node's excitation input.
-* ``REACH`` — identified observed tile: the piecewise-affine reach controller toward the policy's
-  facet (paper eqs. controller/controllerParameter, Kuhn triangulation).
+  With ``control.unidentified_tiles: cross_certified``, an unidentified tile whose policy action is
+  certified by the Lipschitz prediction (paper eq. reachableCondition: one set of vertex controls for
+  every model of Theta) and leads to an observed tile is crossed in ``REACH`` with those controls
+  instead (event ``predicted_reach``; docs/ARCHITECTURE.md §4.9 "Crossing on a prediction"); the
+  identification keeps its samples.
+* ``REACH`` — identified observed tile (or one crossed on its prediction, below): the piecewise-affine
+  reach controller toward the policy's facet (paper eqs. controller/controllerParameter, Kuhn
+  triangulation).
 * ``BLIND_OPEN_LOOP`` — sight lost: play the time-indexed schedule computed, at the first blind
   step, from the last observed state over the policy's nominal blind sequence (paper §IV-C).
 * ``RECOVER`` — schedule over, still blind: dead-reckon with the nominal models and keep following
@@ -34,7 +40,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import linprog, lsq_linear
 
-from blind_planner.abstraction.document import Abstraction, Policy
+from blind_planner.abstraction.document import CERTIFIED, Abstraction, Policy
 from blind_planner.cores.dead_reckoning import DropoutTracker
 from blind_planner.geometry.boxes import Box, interpolate_vertex_values
 from blind_planner.models.affine import AffineModel
@@ -158,6 +164,9 @@ class ControllerCore:
         self.schedule_kind = scenario["risk.schedule"]
         self.final_gain = final_gain
         self.final_approach = scenario["control.final_approach"]
+        self.cross_certified = scenario["control.unidentified_tiles"] == "cross_certified"
+        #: the unidentified tile last crossed on its predicted certificate (one event per entry)
+        self._crossing: int | None = None
         self.lipschitz = (float(scenario["lipschitz.L_df"]), float(scenario["lipschitz.L_g"]))
         self.mode = Mode.HOLD
         self.last_x: np.ndarray | None = None
@@ -264,6 +273,7 @@ class ControllerCore:
             self.expected_exit_tile = self.expected_exit_box = None
         if tile != self.last_tile:
             self.entered_from = self.last_tile
+            self._crossing = None     # a new entry (a re-entry too) is a new crossing
         self.last_x, self.last_tile = x, tile
         info = abstraction.tiles.get(tile) if (abstraction is not None and tile is not None) else None
         model = info.model if info is not None else None
@@ -290,6 +300,16 @@ class ControllerCore:
                     return ControlOutput(interpolate_vertex_values(info.box, b.vertex_inputs, x), Mode.REACH,
                                          tile, True)
             return ControlOutput(self._hold(self.last_model, x), Mode.HOLD, tile, True)
+        if info is not None and model is None and self.cross_certified and tile != goal_tile \
+                and self._crosses_into_sight(abstraction, info, policy):
+            u = self._reach_input(info, policy, x, certified_only=True)
+            if u is not None:
+                if self._crossing != tile:
+                    action = [int(v) for v in policy.actions[tile]]
+                    events.append({"event": "predicted_reach", "tile": tile, "action": action})
+                self._crossing = tile
+                return ControlOutput(u, Mode.REACH, tile, blind)
+        self._crossing = None
         if excitation_u is not None or (info is not None and model is None):
             u = np.zeros(self.scenario.m) if excitation_u is None else np.asarray(excitation_u, dtype=float)
             return ControlOutput(u, Mode.IDENTIFY, tile, blind)
@@ -302,16 +322,27 @@ class ControllerCore:
             return ControlOutput(u, Mode.REACH, tile, blind)
         return ControlOutput(self._hold(model, x), Mode.HOLD, tile, blind)
 
+    @staticmethod
+    def _crosses_into_sight(abstraction: Abstraction, info, policy: Policy | None) -> bool:
+        """The policy's action from unidentified ``info`` leads to an observed tile. Toward a blind tile the
+        tile is identified first: the blind schedule starts from a one-step prediction with the last tile's
+        model, and dead reckoning needs a model to tell sight loss from a dropout (docs/ARCHITECTURE.md §4.9)."""
+        action = policy.actions.get(info.tile_id) if policy is not None else None
+        successor = abstraction.tiles.get(action[1]) if action is not None else None
+        return successor is not None and not successor.blind
+
     def _goal(self, policy: Policy | None) -> np.ndarray:
         """The goal in effect: the policy's (it carries run-time goals), else the scenario's target."""
         return self.target if policy is None or policy.goal is None else np.asarray(policy.goal, dtype=float)
 
     @staticmethod
-    def _reach_input(info, policy: Policy | None, x: np.ndarray) -> np.ndarray | None:
-        """The reach law of the policy's certified action in an observed tile at ``x``, if there is one."""
+    def _reach_input(info, policy: Policy | None, x: np.ndarray, certified_only: bool = False) -> np.ndarray | None:
+        """The reach law of the policy's action in an observed tile at ``x``, if it has vertex controls
+        (``certified_only``: and is CERTIFIED, the only label a tile is crossed on before identification)."""
         action = policy.actions.get(info.tile_id) if policy is not None else None
         for a in (info.observed_actions if action is not None else []):
-            if (a.facet, a.successor) == action and a.vertex_controls is not None:
+            if (a.facet, a.successor) == action and a.vertex_controls is not None and (
+                    not certified_only or a.label == CERTIFIED):
                 return interpolate_vertex_values(info.box, a.vertex_controls, x)
         return None
 
@@ -339,6 +370,7 @@ class ControllerCore:
 
     def _blind_step(self, t_ns, abstraction, policy, events, base: np.ndarray | None = None) -> ControlOutput:
         """Sight loss; ``base``: the state at the previous step (default the last measured pose)."""
+        self._crossing = None
         if self.blind_since_ns is None:
             self.blind_since_ns = t_ns
             events.append({"event": "sight_lost"})

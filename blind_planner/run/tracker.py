@@ -128,6 +128,8 @@ class RunTracker:
         self.identified_tiles = 0
         self.dropouts = 0
         self.unintended_transitions = 0
+        #: unidentified tiles crossed on their predicted certificate (control.unidentified_tiles: cross_certified)
+        self.tiles_crossed_on_prediction = 0
         self.status_errors = 0
         self.rejected_messages = 0            # rejected by the run monitor itself
         #: Messages each node dropped as invalid, per topic (from the nodes' status), and pose conflicts.
@@ -333,6 +335,9 @@ class RunTracker:
         elif event in ("dropout", "dropout_recovered"):   # short pose gaps bridged by dead reckoning
             self.dropouts += event == "dropout"
             self.events.emit(event, stamp, node=node, **extra)
+        elif event == "predicted_reach":
+            self.tiles_crossed_on_prediction += 1
+            self.events.emit("predicted_reach", stamp, node=node, **extra)
         elif event == "unintended_transition":
             self.unintended_transitions += 1
             self.events.emit("unintended_transition", stamp, node=node, message=message, **extra)
@@ -431,6 +436,7 @@ class RunTracker:
             "tiles_visited": dedupe_consecutive(self.tiles_visited),
             "replans": self.replans,
             "identified_tiles": self.identified_tiles,
+            "tiles_crossed_on_prediction": self.tiles_crossed_on_prediction,
             "dropouts": self.dropouts,
             "unintended_transitions": self.unintended_transitions,
             "status_errors": self.status_errors,

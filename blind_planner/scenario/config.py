@@ -106,8 +106,12 @@ DEFAULTS: dict[str, Any] = {
     # docs/ARCHITECTURE.md §3 "Real time").
     # final_approach: tile_invariant (bounded least squares that keeps the next state in the target tile,
     # docs/ARCHITECTURE.md §4.9) | least_squares (the input box only; the behaviour before issue 11).
+    # unidentified_tiles: identify (every observed tile is identified on entry; the paper) |
+    # cross_certified (a tile whose policy action is certified by the Lipschitz prediction is crossed with
+    # that certificate's reach law, identified only if the robot is still in it when the fit is ready;
+    # docs/ARCHITECTURE.md §4.9 "Crossing on a prediction").
     "control": {"rate_hz": 20.0, "blind_watchdog_s": 30.0, "max_dropout_steps": 3,
-                "realtime_wait_fraction": 0.5, "final_approach": "tile_invariant"},
+                "realtime_wait_fraction": 0.5, "final_approach": "tile_invariant", "unidentified_tiles": "identify"},
     "sim": {
         "lockstep": True,
         "real_time_factor": 0.0,
@@ -159,6 +163,7 @@ _ENUMS = {
     "identification.noise_model": ("auto", "none"),
     "identification.bootstrap": ("handover", "return", "start_tile"),
     "control.final_approach": ("tile_invariant", "least_squares"),
+    "control.unidentified_tiles": ("identify", "cross_certified"),
 }
 _POSITIVE = ("target_tolerance", "partition.coarse_size", "partition.h_min", "exploration.C_u",
              "exploration.beta_u", "control.rate_hz", "control.blind_watchdog_s", "sim.max_sim_time",

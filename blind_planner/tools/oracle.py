@@ -20,6 +20,9 @@
 (b) **A lower bound on the continuous minimum time** from the start into the target tolerance ball,
     from the true velocity sets ``V(x) = {f(x) + g(x) u : u in the input box}``
     (:func:`min_time_lower_bound`; why it is a lower bound is in its docstring).
+(c) **Can a learner keep the start?** Whether the drift alone over the first ``m`` control periods
+    (the periods before any method that does not know ``g`` can be sure its input opposes the drift)
+    keeps the robot in the workspace (:func:`start_learnability`; the argument is in its docstring).
 """
 
 from __future__ import annotations
@@ -40,6 +43,7 @@ from blind_planner.abstraction.builder import AbstractionBuilder
 from blind_planner.errors import ConfigError, ShapeError
 from blind_planner.geometry.boxes import Box, barycentric_weights, kuhn_permutations
 from blind_planner.geometry.partition import Partition
+from blind_planner.models.ode import rk4
 from blind_planner.models.true_dynamics import ControlAffineDynamics, true_affine_linearisation
 from blind_planner.reach.edge_weights import certified_time_bound
 from blind_planner.reach.facet import facet_reachability, input_norm_max, tile_remainder
@@ -473,6 +477,62 @@ def _potential_bound(X, F, G, axes, h, input_box, start, target, tolerance, lip_
 # --------------------------------------------------------------------------------------------
 
 
+#: RK4 steps per control period when following the drift flow of :func:`start_learnability`.
+DRIFT_SUBSTEPS = 20
+
+
+@dataclass(frozen=True)
+class StartLearnability:
+    """Answer (c) of the module docstring: does the start survive the periods no learner can control?"""
+
+    learnable: bool
+    periods: int  # m control periods of drift that no learner can be sure to oppose
+    duration_s: float  # periods / control rate
+    clearance_m: float  # distance of the start from the workspace boundary
+    drift_travel_m: float  # distance of the drift flow's end point (or exit point) from the start
+    exit_s: float | None  # when the drift flow leaves the workspace; None if it stays in
+
+    def to_dict(self) -> dict:
+        return {"learnable": self.learnable, "periods": self.periods, "duration_s": self.duration_s,
+                "clearance_m": self.clearance_m, "drift_travel_m": self.drift_travel_m, "exit_s": self.exit_s}
+
+
+def start_learnability(dynamics: ControlAffineDynamics, workspace: Box, start, rate_hz: float,
+                       periods: int | None = None) -> StartLearnability:
+    """Whether the drift flow ``xdot = f(x)`` from ``start`` stays in ``workspace`` for ``m`` control periods.
+
+    Why ``m`` periods (``m`` = input dimension) bound what ANY method can do that knows the input bounds and
+    Lipschitz constants but not ``g``: the input ``u_k`` of period ``k`` is chosen from the poses up to its
+    start, which show the effects of ``u_0 .. u_{k-1}`` only. Let ``w = g(start)^T f / |f|`` (how the inputs act
+    along the drift). An adversary choosing ``g(start)`` as the learner goes (its value at a point is not
+    constrained by ``L_g``) keeps ``w`` orthogonal to the inputs of periods ``0 .. m-2`` (they span at most
+    ``m - 1`` dimensions) and picks its sign at period ``m - 1`` so that ``w . u_{m-1} >= 0``; ``w``'s length and
+    the other rows of ``g`` stay free, so ``g`` can be invertible and hold the robot still inside the input
+    bounds. Then the velocity along the drift is at least ``|f|`` in each of the periods ``0 .. m-1`` whatever
+    the learner does, and the sideways velocity can be made as small as the adversary likes: the robot follows
+    the drift flow for ``m dt``. A start from which that flow leaves the workspace is lost for some ``g``
+    consistent with the learner's knowledge (``g`` varies by at most ``L_g`` times the distance travelled, which
+    the argument neglects: under a metre, 0.03 on the case study); a learner may still survive it by luck. Our
+    bootstrap (docs/ARCHITECTURE.md §4.3) spends period 0 on the drift alone, so its own worst case is one
+    period longer. The family generator (§7.5) refuses starts that fail this test.
+    """
+    start = np.asarray(start, dtype=float).reshape(-1)
+    if start.shape != (workspace.n,):
+        raise ShapeError(f"start_learnability: start has shape {start.shape}, expected ({workspace.n},)")
+    periods = dynamics.m if periods is None else int(periods)
+    dt = 1.0 / float(rate_hz)
+    clearance = float(np.min(np.minimum(start - workspace.lo, workspace.hi - start)))
+
+    x = start.copy()
+    h = dt / DRIFT_SUBSTEPS
+    for k in range(periods * DRIFT_SUBSTEPS):
+        x = rk4(dynamics.f, x, h)
+        if not workspace.contains(x):
+            return StartLearnability(False, periods, periods * dt, clearance,
+                                     float(np.linalg.norm(x - start)), (k + 1) * h)
+    return StartLearnability(True, periods, periods * dt, clearance, float(np.linalg.norm(x - start)), None)
+
+
 def _finite(v: float) -> float | None:
     """JSON has no infinity: None stands for it."""
     return float(v) if math.isfinite(v) else None
@@ -502,6 +562,8 @@ def oracle(scenario: Scenario, partition: str = "initial", cells: int = DEFAULT_
                        "grid_h": tb.grid_h, "nodes": tb.nodes, "bands": tb.bands,
                        "potential_start_s": tb.potential_start_s, "potential_end_s": tb.potential_end_s,
                        "blocked_at_level_s": tb.blocked_level_s},
+        "start_learnability": start_learnability(dyn, scenario.workspace, scenario.start,
+                                                 float(scenario["control.rate_hz"])).to_dict(),
     }
 
 
@@ -536,6 +598,12 @@ def format_report(rep: dict) -> str:
                  f"(potential {sec(tb['potential_bound_s'])}, best direction "
                  f"({', '.join(f'{v:.2f}' for v in tb['direction'])}) {sec(tb['direction_bound_s'])}; "
                  f"grid h {', '.join(f'{v:.3f}' for v in tb['grid_h'])} m, {tb['nodes']} nodes)")
+    sl = rep["start_learnability"]
+    lines.append(f"start {'LEARNABLE' if sl['learnable'] else 'NOT LEARNABLE'}: the drift alone over the first "
+                 f"{sl['periods']} control periods ({sl['duration_s']:.3f} s) "
+                 + (f"carries the robot {sl['drift_travel_m']:.3f} m, out of the workspace at {sl['exit_s']:.3f} s"
+                    if not sl["learnable"] else f"carries the robot {sl['drift_travel_m']:.3f} m and it stays in")
+                 + f" (clearance {sl['clearance_m']:.3f} m)")
     return "\n".join(lines)
 
 

@@ -16,8 +16,11 @@ docs/ARCHITECTURE.md §7.5; issue 11 item 6):
    target at least ``h_min`` from it). Slots alternate between routes *against* and *with* the mean
    drift of the true ``f`` over the workspace (sign of ``(target - start) . mean f``).
 2. **Screening** by the evaluation oracle (:mod:`blind_planner.tools.oracle`, from the true dynamics;
-   never seen by the planner): a candidate is kept only if the tile abstraction admits a path under
-   the true models and the continuous minimum-time bound is finite; otherwise the slot draws again.
+   never seen by the planner): a candidate is kept only if its start is learnable (the drift alone over
+   the first ``m`` control periods, which no method that does not know ``g`` can be sure to oppose,
+   keeps the robot in the workspace: :func:`~blind_planner.tools.oracle.start_learnability`), the tile
+   abstraction admits a path under the true models and the continuous minimum-time bound is finite;
+   otherwise the slot draws again.
 3. **Runs**: :func:`blind_planner.run.in_process.run_closed_loop` for every scenario and every lambda
    (``--jobs`` processes; 1 runs in this process), one row each in ``DIR/family.csv`` written as the runs
    end, and a summary (success rate per lambda, failure reasons, median ratio of traversal time to the
@@ -53,6 +56,7 @@ from blind_planner.tools.oracle import (
     certify_true_tiles,
     min_time_lower_bound,
     scenario_partition,
+    start_learnability,
     tile_path,
 )
 
@@ -187,6 +191,10 @@ def generate_family(base_raw: dict, count: int, seed: int, partition: str = "ini
                 scenario = Scenario.from_dict(raw)
             except ConfigError:
                 refused["invalid"] += 1
+                continue
+            if not start_learnability(scenario.dynamics(), ws, scenario.start,
+                                      float(scenario["control.rate_hz"])).learnable:
+                refused["unlearnable_start"] += 1
                 continue
             fig = oracle_figures(scenario, partition, cells)
             if not fig["feasible"] or not math.isfinite(fig["time_bound_s"]):

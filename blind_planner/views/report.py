@@ -41,6 +41,7 @@ METRIC_ROWS = (
     ("tiles_visited", "tiles visited", ""),
     ("replans", "replans", ""),
     ("identified_tiles", "identified tiles", ""),
+    ("tiles_crossed_on_prediction", "tiles crossed on their prediction", ""),
     ("dropouts", "pose dropouts", ""),
     ("unintended_transitions", "unintended transitions", ""),
     ("status_errors", "status errors", ""),
