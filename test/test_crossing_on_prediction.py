@@ -161,9 +161,31 @@ def test_no_crossing_on_a_prediction_from_a_noisy_reference():
 def test_closed_loop_crosses_tiles_on_their_prediction():
     from blind_planner.run.in_process import run_closed_loop
 
-    crossed = run_closed_loop(Scenario.load("config/case_study.yaml", ["risk.n_samples=500",
-                                                                      "control.unidentified_tiles=cross_certified"]))
+    s = Scenario.load("config/case_study.yaml", ["risk.n_samples=500", "control.unidentified_tiles=cross_certified"])
+    seen = {}
+
+    def observer(t_ns, x, observed, abstraction, policy):
+        if abstraction is not None:
+            seen[abstraction.version] = abstraction
+
+    crossed = run_closed_loop(s, observer=observer)
     assert crossed.metrics["success"]
+    # soundness with the models the run FITTED (not true linearisations): every predicted certificate with
+    # controls in any abstraction the run built holds under the true dynamics
+    certs = {}
+    for a in seen.values():
+        for info in a.tiles.values():
+            if not info.blind and info.model is None:
+                for act in info.observed_actions:
+                    if act.label == CERTIFIED and act.vertex_controls is not None:
+                        key = (tuple(info.box.lo), act.facet, np.asarray(act.vertex_controls).tobytes())
+                        certs[key] = (info.box, act)
+    assert len(certs) >= 20
+    boxes, acts = zip(*certs.values())
+    check = true_closed_loop_check_batch(np.array([b.lo for b in boxes]), np.array([b.hi for b in boxes]),
+                                         np.array([a.vertex_controls for a in acts]), np.array([a.facet for a in acts]),
+                                         s.dynamics(), grid=11, facet_grid=21)
+    assert np.all(check.ok)
     assert crossed.metrics["tiles_crossed_on_prediction"] >= 1
     assert crossed.metrics["tiles_crossed_on_prediction"] == sum(e["event"] == "predicted_reach"
                                                                  for e in crossed.events)
