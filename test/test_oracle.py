@@ -102,26 +102,59 @@ def test_start_learnability_is_the_hand_computed_drift_over_m_periods(clearance,
     assert rep["start_learnability"]["learnable"] is learnable
 
 
+def _adversary(f: np.ndarray, u0: np.ndarray, u1: np.ndarray) -> np.ndarray:
+    """The docstring's adversarial ``g`` for m = 2: ``w = g^T f/|f|`` orthogonal to ``u0``, its sign chosen once
+    ``u1`` is played, long enough to cancel the drift; the other row small and orthogonal to ``w``."""
+    fhat = f / np.linalg.norm(f)
+    perp = np.array([-fhat[1], fhat[0]])
+    w = np.array([-u0[1], u0[0]])                     # orthogonal to u0 (any w if u0 = 0)
+    w = w if np.linalg.norm(w) > 1e-9 else np.array([1.0, 0.0])
+    w *= 1.0 if w @ u1 >= 0 else -1.0
+    w *= 2.0 * np.linalg.norm(f) / np.linalg.norm(w)
+    sideways = 1e-3 * np.array([-w[1], w[0]])
+    return np.outer(fhat, w) + np.outer(perp, sideways)
+
+
 def test_the_adversary_of_start_learnability_defeats_any_first_m_inputs():
     # The docstring's argument for m = 2: whatever the learner's inputs u0, u1, some invertible g that can
     # hold the robot still inside the input bounds keeps the velocity along the drift >= |f| in both periods.
     rng = np.random.default_rng(0)
     f = np.array([-4.5, -4.5])
     fhat = f / np.linalg.norm(f)
-    perp = np.array([-fhat[1], fhat[0]])
     for _ in range(200):
         u0, u1 = rng.uniform(-5, 5, size=(2, 2))
-        w = np.array([-u0[1], u0[0]])                     # orthogonal to u0 (any w if u0 = 0)
-        w = w if np.linalg.norm(w) > 1e-9 else np.array([1.0, 0.0])
-        w *= 1.0 if w @ u1 >= 0 else -1.0                  # its sign chosen once u1 is played
-        w *= 2.0 * np.linalg.norm(f) / np.linalg.norm(w)   # long enough to cancel the drift within the bounds
-        sideways = 1e-3 * np.array([-w[1], w[0]])           # the other row: small, orthogonal to w
-        g = np.outer(fhat, w) + np.outer(perp, sideways)
+        g = _adversary(f, u0, u1)
         assert abs(np.linalg.det(g)) > 1e-6
         hold = np.linalg.solve(g, -f)                      # the input that holds the robot still
         assert np.all(np.abs(hold) <= 5.0)
         for u in (u0, u1):
             assert fhat @ (f + g @ u) >= np.linalg.norm(f) - 1e-9
+
+
+def test_every_start_called_unlearnable_is_lost_to_the_adversary():
+    # xdot = (0, -1.5) + g u, |u_i| <= 2, 20 Hz: wherever start_learnability says NOT learnable, the adversary's
+    # g (which can hold the robot still inside the bounds) carries it out of the workspace within the two
+    # periods, whatever the learner plays; a verdict over more periods than m would fail here.
+    rng = np.random.default_rng(1)
+    f = np.array([0.0, -1.5])
+    verdicts = []
+    for clearance in np.linspace(0.02, 0.30, 15):
+        s = Scenario.from_dict(constant_drift(tuple(f), 2.0, (0.5, -4.0 + clearance), (0.5, 3.0)))
+        res = oracle.start_learnability(s.dynamics(), s.workspace, s.start, float(s["control.rate_hz"]))
+        verdicts.append(res.learnable)
+        if res.learnable:
+            continue
+        for k in range(50):
+            u0, u1 = rng.uniform(-2, 2, size=(2, 2))
+            if k == 0:
+                u1 = u0        # a learner that repeats its input: the adversary's least displacement, m dt |f|
+            g = _adversary(f, u0, u1)
+            assert np.all(np.abs(np.linalg.solve(g, -f)) <= 2.0)
+            x = np.array(s.start, dtype=float)
+            for u in (u0, u1):
+                x = x + s.dt * (f + g @ u)
+            assert not s.workspace.contains(x)
+    assert not all(verdicts) and any(verdicts)
 
 
 def test_cli_prints_json_and_the_table(tmp_path, capsys):

@@ -376,8 +376,7 @@ class AbstractionBuilder:
             lab, times, pred_controls = self._predicted_labels(pred)
             labels.update(lab)
             exit_time.update(times)
-            if self.cross_certified:   # only then may the controller play them in an unidentified tile
-                controls.update(pred_controls)
+            controls.update(pred_controls)
         stats.predicted_tiles = len(pred)
         # Observed actions: one per (facet, neighbour); exploration weights need the graph first.
         edges = []   # (tile, facet, neighbour, label)
@@ -514,8 +513,9 @@ class AbstractionBuilder:
         """Labels, worst-case exit-time bounds and vertex controls of unidentified observed tiles (paper
         §III-A). The controls (``(2n, 2^n, m)`` per tile, NaN where a facet is not certified, or certified
         from a reference with an identification error bound) hold for every model of the certifying Theta
-        (eq. reachableCondition): the reach law a tile can be crossed with before it is identified
-        (``control.unidentified_tiles: cross_certified``, docs/ARCHITECTURE.md §4.9)."""
+        (eq. reachableCondition): the reach law a tile can be crossed with before it is identified, kept
+        only with ``control.unidentified_tiles: cross_certified`` (docs/ARCHITECTURE.md §4.9; none otherwise,
+        so the controller never plays them)."""
         p = self.partition
         labels: dict[int, list[str]] = {}
         times: dict[int, np.ndarray] = {}
@@ -540,10 +540,11 @@ class AbstractionBuilder:
             labels[t] = [names[int(v)] for v in res.labels[i]]
             certified = res.labels[i] == predicted_reachability.CERTIFIED
             times[t] = np.where(certified, tb[i], np.inf)
-            # controls to cross with only from a noise-free reference: a noisy one's own bound is not in
-            # the predicted Theta (docs/ARCHITECTURE.md §4.9 "Crossing on a prediction")
-            exact = np.array([r >= 0 and ref_ids[r] not in self.errors for r in res.reference[i]])
-            controls[t] = np.where((certified & exact)[:, None, None], res.vertex_controls[i], np.nan)
+            if self.cross_certified:
+                # controls to cross with only from a noise-free reference: a noisy one's own bound is not in
+                # the predicted Theta (docs/ARCHITECTURE.md §4.9 "Crossing on a prediction")
+                exact = np.array([r >= 0 and ref_ids[r] not in self.errors for r in res.reference[i]])
+                controls[t] = np.where((certified & exact)[:, None, None], res.vertex_controls[i], np.nan)
         return labels, times, controls
 
     def _blind_tile(self, info: TileInfo, stats: BuildStats) -> None:

@@ -48,6 +48,7 @@ import numpy as np
 
 from blind_planner.errors import ConfigError
 from blind_planner.geometry.boxes import Box
+from blind_planner.models.true_dynamics import ControlAffineDynamics
 from blind_planner.run.recording import write_json_atomic
 from blind_planner.scenario.config import Scenario, apply_overrides, read_yaml
 from blind_planner.tools.oracle import (
@@ -145,15 +146,18 @@ def _rounded(v) -> list:
     return np.round(np.asarray(v, dtype=float), 3).tolist()
 
 
-def oracle_figures(scenario: Scenario, partition: str = "initial", cells: int = DEFAULT_CELLS) -> dict:
-    """The oracle's tile-path answer and, only for a feasible path, its minimum-time lower bound."""
+def oracle_figures(scenario: Scenario, partition: str = "initial", cells: int = DEFAULT_CELLS,
+                   dynamics: ControlAffineDynamics | None = None) -> dict:
+    """The oracle's tile-path answer and, only for a feasible path, its minimum-time lower bound.
+    ``dynamics``: the scenario's true dynamics, if already compiled (built from the scenario otherwise)."""
+    dyn = scenario.dynamics() if dynamics is None else dynamics
     part = scenario_partition(scenario, partition)
-    cert = certify_true_tiles(scenario, part)
+    cert = certify_true_tiles(scenario, part, dyn)
     path = tile_path(cert, part.locate(scenario.start), part.locate(scenario.target))
     out = {"feasible": path.feasible, "path_time_bound_s": path.path_time_bound_s, "time_bound_s": math.inf}
     if path.feasible:
         out["time_bound_s"] = min_time_lower_bound(
-            scenario.dynamics(), scenario.workspace, scenario.input_box, scenario.start, scenario.target,
+            dyn, scenario.workspace, scenario.input_box, scenario.start, scenario.target,
             float(scenario["target_tolerance"]), float(scenario["lipschitz.L_df"]),
             float(scenario["lipschitz.L_g"]), cells=cells).lower_bound_s
     return out
@@ -169,6 +173,7 @@ def generate_family(base_raw: dict, count: int, seed: int, partition: str = "ini
     ws = base.workspace
     h = float(base["partition.h_min"])
     drift = mean_drift(base)
+    dyn = base.dynamics()   # every candidate keeps the base's dynamics: compiled once
     rng = np.random.default_rng(seed)
     refused: Counter = Counter()
     family: list[FamilyScenario] = []
@@ -192,11 +197,10 @@ def generate_family(base_raw: dict, count: int, seed: int, partition: str = "ini
             except ConfigError:
                 refused["invalid"] += 1
                 continue
-            if not start_learnability(scenario.dynamics(), ws, scenario.start,
-                                      float(scenario["control.rate_hz"])).learnable:
+            if not start_learnability(dyn, ws, scenario.start, float(scenario["control.rate_hz"])).learnable:
                 refused["unlearnable_start"] += 1
                 continue
-            fig = oracle_figures(scenario, partition, cells)
+            fig = oracle_figures(scenario, partition, cells, dyn)
             if not fig["feasible"] or not math.isfinite(fig["time_bound_s"]):
                 refused["oracle_infeasible"] += 1
                 continue
