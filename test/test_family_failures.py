@@ -222,7 +222,7 @@ def test_the_family_tool_flies_only_the_scenarios_asked_for_and_keeps_their_fold
     base = Path(__file__).resolve().parents[1] / "config" / "case_study.yaml"
     out = tmp_path / "fam"
     args = ["--base", str(base), "--count", "2", "--seed", "0", "--out", str(out), "--lambdas", "1",
-            "--cells", "60", "--set", "sim.max_sim_time=20"]
+            "--cells", "60", "--lp-cells", "16", "--set", "sim.max_sim_time=20"]
     assert sf.main([*args, "--only", "001", "--folders"]) == 0
     rows = sf.read_rows(out / "family.csv")
     assert [r["scenario_id"] for r in rows] == ["001"]

@@ -167,12 +167,98 @@ def test_cli_prints_json_and_the_table(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "tile path: FEASIBLE" in text and "continuous minimum time >=" in text and "start LEARNABLE" in text
     assert oracle.main(["--scenario", str(tmp_path / "missing.yaml")]) == 2
+    with pytest.raises(SystemExit):
+        oracle.main(["--scenario", str(path), "--lp-cells", "-1"])
+    assert "--lp-cells" in capsys.readouterr().err
 
 
 def test_ci_small_bound_is_below_the_closed_loop_time():
     s = Scenario.load(ROOT / "config" / "ci_small.yaml")
     run = run_closed_loop(s)
     assert run.result.success
-    rep = oracle.oracle(s, cells=CELLS)
-    assert rep["feasible"]
+    rep = oracle.oracle(s, cells=CELLS, lp_cells=16)
+    assert rep["feasible"] and rep["time_bound"]["lp_nodes"] > 0
     assert 0 < rep["min_time_lower_bound_s"] <= run.metrics["traversal_time_s"]
+
+
+def test_the_programme_potential_is_tight_on_a_diagonal_climb_and_any_potential_gives_a_bound():
+    # xdot = (-1.5, -1.5) + u, |u_i| <= 2: 0.5 m/s at most along +x1 and along +x2, both at once. From
+    # (-2, -2) to (1.5, 0.5) the fastest way covers 3.5 - 0.2 m of x1 (and the 2.5 m of x2 meanwhile):
+    # 3.3 / 0.5 = 6.6 s.
+    drift, half, tol = (-1.5, -1.5), 2.0, 0.2
+    s = Scenario.from_dict(constant_drift(drift, half, (-2.0, -2.0), (1.5, 0.5), tol))
+    exact = 3.3 / 0.5
+    tb = oracle.min_time_lower_bound(s.dynamics(), s.workspace, s.input_box, s.start, s.target, tol, 0.0, 0.0,
+                                     cells=CELLS, lp_cells=40)
+    assert tb.lp_bound_s <= exact + 1e-9
+    # the programme ends within a cell diagonal (0.28 m) beyond the ball: at most 0.28 / 0.5 s short
+    assert tb.lp_bound_s >= exact - 0.3 / 0.5
+    assert tb.lower_bound_s >= tb.lp_bound_s and tb.lp_nodes == 41 * 41
+    # the band bound holds for any potential, a noisy or random one included (its sigma_S are recomputed)
+    axes, h, X, F, G, R, lip = oracle._grid_data(s.dynamics(), s.workspace, s.input_box, 40, 0.0, 0.0)
+    phi = oracle.lp_potential(X, F, G, axes, h, s.input_box, s.start, s.target, tol, lip * R)
+    rng = np.random.default_rng(0)
+    for candidate in (phi, phi + rng.normal(0.0, 0.3, phi.shape), rng.uniform(0.0, 20.0, phi.shape),
+                      X @ np.array([1.0, 1.0])):
+        bound = oracle._band_bound(candidate, X, F, G, axes, h, s.input_box, s.start, s.target, tol, lip * R,
+                                   oracle.DEFAULT_BANDS)[0]
+        assert bound <= exact + 1e-9
+
+
+def _greedy_time(dynamics, input_box, start, target, tolerance, dt=0.01, t_max=200.0) -> float:
+    """An achievable time under the true dynamics (so an upper bound on the minimum time): every ``dt`` the
+    input on an 11 x 11 grid of the box whose RK4 step ends nearest the target, held for the step."""
+    from blind_planner.models.ode import rk4
+
+    grid = [np.linspace(lo, hi, 11) for lo, hi in zip(input_box.lo, input_box.hi)]
+    inputs = np.stack(np.meshgrid(*grid, indexing="ij"), -1).reshape(-1, input_box.n)
+    x, t = np.asarray(start, float), 0.0
+    while np.linalg.norm(x - target) > tolerance:
+        ends = rk4(lambda y: dynamics.f(y) + np.einsum("kij,kj->ki", dynamics.g(y), inputs),
+                   np.broadcast_to(x, (inputs.shape[0], x.size)), dt)
+        x = ends[int(np.argmin(np.linalg.norm(ends - target, axis=1)))]
+        t += dt
+        assert t < t_max
+    return t
+
+
+def test_on_the_case_study_dynamics_the_programme_raises_the_bound_and_stays_below_an_achievable_time():
+    # A climb against the drift across most of the workspace (scenario family seed 0, scenario 000).
+    s = Scenario.load(ROOT / "config" / "case_study.yaml", ["start=[-2.54, -5.421]", "target=[-0.745, 4.445]"])
+    dyn = s.dynamics()
+    tb = oracle.min_time_lower_bound(dyn, s.workspace, s.input_box, s.start, s.target, 0.2,
+                                     float(s["lipschitz.L_df"]), float(s["lipschitz.L_g"]), lp_cells=30)
+    assert tb.lp_bound_s > 1.5 * max(tb.potential_bound_s, tb.direction_bound_s)
+    assert tb.lower_bound_s == tb.lp_bound_s
+    greedy = _greedy_time(dyn, s.input_box, s.start, s.target, 0.2)
+    assert tb.lower_bound_s <= greedy
+    # the oracle's achievable time follows the programme's potential: a real trajectory, faster than greedy
+    reach = oracle.achievable_time(dyn, s.workspace, s.input_box, s.start, s.target, 0.2, tb.potential)
+    assert tb.lower_bound_s <= reach < 0.9 * greedy
+    assert oracle.achievable_time(dyn, s.workspace, s.input_box, s.start, s.target, 0.2) == pytest.approx(greedy)
+
+
+def test_achievable_time_is_the_hand_computed_minimum_time_for_constant_drift_to_a_period():
+    # xdot = (1, 0) + u, |u_i| <= 2, from (2, 0.5) to (-2, 0.5): 1 m/s at most toward -x1, (4 - 0.2) / 1 s;
+    # greedy meets it to one control period, and a real trajectory never beats the lower bound
+    s = Scenario.from_dict(constant_drift((1.0, 0.0), 2.0, (2.0, 0.5), (-2.0, 0.5)))
+    t = oracle.achievable_time(s.dynamics(), s.workspace, s.input_box, s.start, s.target, 0.2)
+    assert 3.8 - 1e-9 <= t <= 3.8 + oracle.ACHIEVABLE_DT + 1e-9
+    # with no authority toward the target the run stalls and reports no trajectory
+    blocked = Scenario.from_dict(constant_drift((-3.0, 0.0), 1.0, (-2.5, 0.5), (2.5, 0.5)))
+    assert oracle.achievable_time(blocked.dynamics(), blocked.workspace, blocked.input_box, blocked.start,
+                                  blocked.target, 0.2) == np.inf
+    # one input for two states (xdot = (1, 0) + (u, 0)): the same 3.8 s along x1
+    raw = constant_drift((1.0, 0.0), 2.0, (2.0, 0.5), (-2.0, 0.5))
+    raw.update(input_bounds=[[-2.0, 2.0]], dynamics={"f": ["1.0", "0.0"], "g": [["1"], ["0"]]})
+    one = Scenario.from_dict(raw)
+    t = oracle.achievable_time(one.dynamics(), one.workspace, one.input_box, one.start, one.target, 0.2)
+    assert 3.8 - 1e-9 <= t <= 3.8 + oracle.ACHIEVABLE_DT + 1e-9
+
+
+def test_grid_potential_interpolates_affine_functions_exactly():
+    axes = [np.linspace(-1.0, 1.0, 5), np.linspace(0.0, 2.0, 3)]
+    X = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 2)
+    pot = oracle.GridPotential(axes, np.array([0.5, 1.0]), X @ np.array([2.0, -1.0]) + 3.0)
+    pts = np.random.default_rng(1).uniform([-1.0, 0.0], [1.0, 2.0], size=(50, 2))
+    np.testing.assert_allclose(pot(pts), pts @ np.array([2.0, -1.0]) + 3.0, atol=1e-12)

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from scipy.optimize import linprog
 
 from blind_planner.errors import ShapeError
-from blind_planner.geometry.boxes import Box, barycentric_weights, incidence, unit_normals
+from blind_planner.geometry.boxes import Box, barycentric_weights, incidence, unit_barycentric_weights, unit_normals
 from blind_planner.models.affine import AffineModel
 from blind_planner.models.ode import rk4
 from blind_planner.models.true_dynamics import ControlAffineDynamics
@@ -27,7 +27,6 @@ from blind_planner.tools.reachability_map import (
     grid_tiles,
     true_closed_loop_check,
     true_closed_loop_check_batch,
-    unit_barycentric_weights,
 )
 from blind_planner.tools.reachability_map import main as reachability_map_main
 

@@ -16,18 +16,19 @@ from blind_planner.tools.oracle import oracle
 ROOT = Path(__file__).resolve().parents[1]
 BASE = ROOT / "config" / "case_study.yaml"
 CELLS = 60   # a coarser time-bound grid keeps the test short; the bound stays a valid lower bound
+LP_CELLS = 16   # likewise the linear programme's grid (half a second a scenario instead of ten)
 
 
 @pytest.fixture(scope="module")
 def family():
-    return sf.generate_family(read_yaml(BASE), 4, seed=3, cells=CELLS)
+    return sf.generate_family(read_yaml(BASE), 4, seed=3, cells=CELLS, lp_cells=LP_CELLS)
 
 
 def test_generation_is_seeded_and_deterministic(family):
-    again = sf.generate_family(read_yaml(BASE), 4, seed=3, cells=CELLS)
+    again = sf.generate_family(read_yaml(BASE), 4, seed=3, cells=CELLS, lp_cells=LP_CELLS)
     assert [m.raw for m in again[0]] == [m.raw for m in family[0]]
     assert again[1] == family[1]
-    other = sf.generate_family(read_yaml(BASE), 2, seed=4, cells=CELLS)[0]
+    other = sf.generate_family(read_yaml(BASE), 2, seed=4, cells=CELLS, lp_cells=LP_CELLS)[0]
     assert [m.start for m in other] != [m.start for m in family[0][:2]]
 
 
@@ -40,9 +41,11 @@ def test_every_scenario_validates_is_oracle_feasible_and_follows_the_rules(famil
     for m in members:
         sc = Scenario.from_dict(m.raw)
         assert sc["dynamics"] == base["dynamics"] and sc["lipschitz"] == base["lipschitz"]
-        rep = oracle(sc, cells=CELLS)
+        rep = oracle(sc, cells=CELLS, lp_cells=LP_CELLS)
         assert rep["feasible"] and rep["start_learnability"]["learnable"]
         assert rep["min_time_lower_bound_s"] == pytest.approx(m.oracle_time_bound_s)
+        assert rep["achievable_time_s"] == pytest.approx(m.oracle_achievable_s)
+        assert m.oracle_time_bound_s <= m.oracle_achievable_s < np.inf     # the minimum time lies between
         start, target = np.array(m.start), np.array(m.target)
         lo, hi = np.array(m.blind_box).T
         assert np.all(start >= ws.lo + sf.START_MARGIN - 1e-9) and np.all(start <= ws.hi - sf.START_MARGIN + 1e-9)
@@ -59,7 +62,7 @@ def test_unlearnable_starts_are_refused(monkeypatch):
     kept = (np.array([-2.94, -6.5]), np.array([0.253, -1.905]), np.array([-1.0, -4.0]), np.array([0.0, -3.0]))
     draws = iter([lost, kept])
     monkeypatch.setattr(sf, "_draw", lambda rng, ws, h: next(draws))
-    members, refused = sf.generate_family(read_yaml(BASE), 1, seed=0, cells=CELLS)
+    members, refused = sf.generate_family(read_yaml(BASE), 1, seed=0, cells=CELLS, lp_cells=LP_CELLS)
     assert refused == {"unlearnable_start": 1}
     assert members[0].start == [-2.94, -6.5] and members[0].attempts == 2
 
@@ -103,7 +106,7 @@ def test_lambda_comparison_classifies_how_the_route_changes():
 def test_a_tiny_family_runs_end_to_end(tmp_path, capsys):
     out = tmp_path / "fam"
     rc = sf.main(["--base", str(BASE), "--count", "2", "--seed", "0", "--out", str(out), "--lambdas", "1",
-                  "--jobs", "1", "--cells", str(CELLS), "--set", "sim.max_sim_time=30"])
+                  "--jobs", "1", "--cells", str(CELLS), "--lp-cells", str(LP_CELLS), "--set", "sim.max_sim_time=30"])
     assert rc == 0
     with (out / "family.csv").open() as fh:
         reader = csv.DictReader(fh)
@@ -117,11 +120,17 @@ def test_a_tiny_family_runs_end_to_end(tmp_path, capsys):
             assert float(r["ratio"]) == pytest.approx(float(r["traversal_time_s"]) / float(r["oracle_time_bound_s"]),
                                                       rel=1e-2)
             assert float(r["traversal_time_s"]) >= float(r["oracle_time_bound_s"])
+            assert float(r["ratio_achievable"]) == pytest.approx(
+                float(r["traversal_time_s"]) / float(r["oracle_achievable_s"]), rel=1e-2)
+            assert float(r["ratio_achievable"]) <= float(r["ratio"])
             assert float(r["blind_time_s"]) >= 0 and float(r["blind_tiles_entered"]) >= 0
     summary = json.loads((out / "family.json").read_text())["summary"]
     assert summary["1"]["runs"] == 2
+    assert "median_ratio_achievable" in summary["1"]
     assert summary["1"]["successes"] == sum(r["result"] == "succeeded" for r in rows)
     assert len(json.loads((out / "scenarios.json").read_text())) == 2
     assert "lambda 1:" in capsys.readouterr().out
     assert sf.main(["--out", str(out), "--summary-only"]) == 0
     assert json.loads((out / "family.json").read_text())["summary"] == summary
+    assert sf.main(["--base", str(BASE), "--count", "2", "--out", str(out), "--lp-cells", "-1"]) == 2
+    assert "--lp-cells" in capsys.readouterr().err

@@ -71,7 +71,7 @@ REFRESH_TOL = 1e-9
 #: (tile sizes are powers-of-two fractions of the coarse size; the slack absorbs their rounding).
 SIZE_RTOL = 1e-9
 #: Exit margin (m/s) of the fit's own test that makes an uncertified facet of an identified tile
-#: EXPLORABLE (:meth:`AbstractionBuilder._explorable_facets`, docs/ARCHITECTURE.md §4.11).
+#: EXPLORABLE (:meth:`AbstractionBuilder._explorable_facets`, docs/ARCHITECTURE.md §4.6).
 EXPLORE_EXIT_MARGIN = 1e-3
 
 #: Blind-facet results of this process by their exact inputs (tile id, box, facet, Theta, input box,
@@ -205,6 +205,9 @@ class AbstractionBuilder:
         self.exit_margin = float(rp["exit_margin"])   # > 0: validation rejects 0 (strict '>')
         self.side_margin = float(rp["side_margin"])
         self.bounds_reference = rp["bounds_reference"]
+        #: nominal: observed certified edges cost the model's closed-loop crossing time | bound (the paper's;
+        #: docs/ARCHITECTURE.md §4.6)
+        self.nominal_edge_time = rp["edge_time"] == "nominal"
         rk = scenario["risk"]
         self.estimator = rk["estimator"]
         #: conditioned: blind outcomes per entry facet too (docs/ARCHITECTURE.md §4.7) | pooled
@@ -358,7 +361,7 @@ class AbstractionBuilder:
             rem = reachability.tile_remainder(lo, hi, batch.x_ref, self.input_box, self.L_df, self.L_g)
             fr = reachability.facet_reachability(lo, hi, batch, self.input_box, exit_margin=self.exit_margin,
                                                  side_margin=self.side_margin, remainder=rem)
-            times = edge_weights.certified_time_bound(lo, hi, fr.exit_speed_guaranteed)
+            times = self._edge_times(lo, hi, batch, fr.vertex_controls, fr.exit_speed_guaranteed)
             for i, t in enumerate(exact):
                 labels[t] = [CERTIFIED if fr.feasible[i, k] else EXCLUDED for k in range(2 * p.n)]
                 controls[t] = fr.vertex_controls[i]
@@ -468,8 +471,17 @@ class AbstractionBuilder:
             lo, hi, reachability.ModelBatch.from_models([shifted]), np.array([0.0, error.eps_B, error.eps_c]),
             ubox, exit_margin=self.exit_margin, side_margin=self.side_margin, remainder=rem,
             cells=reachability.input_cells_about_origin(ubox))
-        times = edge_weights.certified_time_bound(lo, hi, fr.exit_speed_guaranteed)
-        return fr.feasible[0], fr.vertex_controls[0] + u_ref, times[0]
+        controls = fr.vertex_controls[0] + u_ref
+        times = self._edge_times(lo, hi, reachability.ModelBatch.from_models([model]), controls[None],
+                                 fr.exit_speed_guaranteed)
+        return fr.feasible[0], controls, times[0]
+
+    def _edge_times(self, lo, hi, batch, vertex_controls, exit_speed_guaranteed) -> np.ndarray:
+        """(T, 2n) time costs of certified observed edges: the paper's bound (§III-C), or with
+        ``reachability.edge_time: nominal`` the model's closed-loop crossing time (docs/ARCHITECTURE.md §4.6)."""
+        if not self.nominal_edge_time:
+            return edge_weights.certified_time_bound(lo, hi, exit_speed_guaranteed)
+        return edge_weights.nominal_crossing_time(lo, hi, batch.A, batch.B, batch.c, batch.x_ref, vertex_controls)
 
     def _explorable_facets(self, tiles: list[int], labels: dict, controls: dict) -> int:
         """Relabel EXCLUDED facets of identified ``tiles`` that the fit itself reaches as EXPLORABLE.

@@ -201,6 +201,27 @@ def barycentric_weights(box: Box, x) -> np.ndarray:
     return w
 
 
+def unit_barycentric_weights(y: np.ndarray) -> np.ndarray:
+    """Kuhn-triangulation barycentric weights ``(N, 2^n)`` of points ``y`` ``(N, n)`` in the unit cube.
+
+    Vectorised twin of :func:`barycentric_weights` (same clamping and tie-breaking); the
+    weights depend only on the normalised coordinates, so one table serves every tile.
+    """
+    y = np.clip(np.atleast_2d(np.asarray(y, dtype=float)), 0.0, 1.0)
+    N, n = y.shape
+    perm = np.argsort(-y, axis=1, kind="stable")
+    ys = np.take_along_axis(y, perm, axis=1)
+    lam = np.empty((N, n + 1))
+    lam[:, 0] = 1.0 - ys[:, 0]
+    lam[:, 1:-1] = ys[:, :-1] - ys[:, 1:]
+    lam[:, -1] = ys[:, -1]
+    idx = np.zeros((N, n + 1), dtype=np.intp)
+    idx[:, 1:] = np.cumsum(1 << perm, axis=1)
+    w = np.zeros((N, 2**n))
+    np.add.at(w, (np.repeat(np.arange(N), n + 1), idx.ravel()), lam.ravel())
+    return w
+
+
 def interpolate_vertex_values(box: Box, vertex_values: np.ndarray, x) -> np.ndarray:
     """Piecewise-affine interpolation of ``vertex_values`` ``(2^n, m)`` at ``x`` -> ``(m,)``."""
     vertex_values = np.asarray(vertex_values, dtype=float)

@@ -6,6 +6,10 @@
   §9.1). For predicted tiles ``c_1`` is the worst case over Theta
   (:attr:`PredictedReachability.exit_speed_worst`); for a guarantee on the true dynamics subtract
   the within-tile remainder (:attr:`FacetReachability.exit_speed_guaranteed`). Seconds.
+* Nominal crossing times (``reachability.edge_time: nominal``, docs/ARCHITECTURE.md §4.6): the time the
+  identified model's closed loop under the chosen vertex controls takes from the centre of the facet
+  opposite the exit facet to the exit facet (:func:`nominal_crossing_time`); an expectation like the blind
+  tiles' rollout times, not a worst case. Seconds.
 * Uncertain edges: ``w = C_u l_u / (1 + beta_u E[IG_e])`` with
   ``E[IG_e] = p_e sum_{e' in E(l')} H(e')``, ``E(l')`` the uncertain out-edges of the tile the edge
   reaches (all of them, the one leading back included), ``H`` the binary entropy in nats and
@@ -20,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 
 from blind_planner.errors import ShapeError
-from blind_planner.geometry.boxes import unit_normals, vertex_bits
+from blind_planner.geometry.boxes import unit_barycentric_weights, unit_normals, vertex_bits
 
 #: Prior probability that an uncertain edge exists when nothing else is known (docs/ARCHITECTURE.md §4.6).
 P_PRIOR = 0.5
@@ -50,6 +54,70 @@ def time_bound(extent, exit_speed_min) -> np.ndarray:
 def certified_time_bound(tiles_lo, tiles_hi, exit_speed_min) -> np.ndarray:
     """(T, 2n) exit-time bound of every tile/facet from its ``c_1`` (T, 2n), paper §III-C."""
     return time_bound(exit_extent(tiles_lo, tiles_hi), exit_speed_min)
+
+
+#: Progress steps (midpoint rule in the exit coordinate) of :func:`nominal_crossing_time`.
+CROSSING_STEPS = 32
+
+
+def nominal_crossing_time(tiles_lo, tiles_hi, A, B, c, x_ref, vertex_controls, steps: int = CROSSING_STEPS,
+                          ) -> np.ndarray:
+    """(T, 2n) time (s) the closed loop ``xdot = A (x - x_ref) + B u(x) + c`` takes from the centre of the
+    facet opposite exit facet ``k`` to facet ``k``; ``u(x)`` interpolates ``vertex_controls`` (T, 2n, 2^n, m)
+    on the Kuhn simplices (the reach law the controller plays, paper eq. controllerParameter).
+
+    ``A`` (T, n, n), ``B`` (T, n, m), ``c`` (T, n), ``x_ref`` (T, n). Integrated with the midpoint rule in
+    the exit coordinate ``s`` (0 at the opposite facet, 1 at the exit): ``dt/ds = w / (n_k . xdot)`` with
+    ``w`` the tile's width along ``n_k``, and the other coordinates following ``dx/ds = xdot dt/ds``,
+    clamped to the tile. ``inf`` where the controls are NaN (no certificate) or the exit speed is not
+    positive on the way (the model cannot reach the facet from there). Exact for constant fields; for
+    an affine field along the exit axis alone it converges to ``w ln(v_1/v_0) / (v_1 - v_0)`` (the
+    speeds ``v_0``, ``v_1`` at the two facets), which the paper's bound ``w / min_j v_j`` exceeds.
+    """
+    lo = np.atleast_2d(np.asarray(tiles_lo, dtype=float))
+    hi = np.atleast_2d(np.asarray(tiles_hi, dtype=float))
+    U = np.asarray(vertex_controls, dtype=float)
+    T, n = lo.shape
+    E = 2 * n
+    if U.shape[:3] != (T, E, 2**n):
+        raise ShapeError(f"vertex_controls: expected shape ({T}, {E}, {2**n}, m), got {U.shape}")
+    size = hi - lo
+    axis = np.arange(E) // 2
+    sign = np.where(np.arange(E) % 2 == 1, 1.0, -1.0)
+    # pairs (tile, facet), flattened
+    ti = np.repeat(np.arange(T), E)
+    ax = np.tile(axis, T)
+    sg = np.tile(sign, T)
+    Up = U.reshape(T * E, 2**n, -1)
+    ok = np.all(np.isfinite(Up), axis=(1, 2))
+    Up = np.where(ok[:, None, None], Up, 0.0)
+    y = np.full((T * E, n), 0.5)
+    y[np.arange(T * E), ax] = np.where(sg > 0, 0.0, 1.0)
+    sz = size[ti]
+    width = sz[np.arange(T * E), ax]
+
+    def rate(yy):
+        """(dy/ds, dt/ds) at unit coordinates ``yy``."""
+        x = lo[ti] + yy * sz
+        u = np.einsum("pv,pvm->pm", unit_barycentric_weights(yy), Up)
+        xdot = (np.einsum("pij,pj->pi", np.asarray(A, float)[ti], x - np.asarray(x_ref, float)[ti])
+                + np.einsum("pij,pj->pi", np.asarray(B, float)[ti], u) + np.asarray(c, float)[ti])
+        v = sg * xdot[np.arange(T * E), ax]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dtds = np.where(v > 0, width / v, np.inf)
+            dyds = np.where(np.isfinite(dtds)[:, None], xdot * dtds[:, None] / sz, 0.0)
+        return dyds, dtds
+
+    ds = 1.0 / steps
+    t = np.zeros(T * E)
+    for _ in range(steps):
+        dyds, _ = rate(y)
+        mid = np.clip(y + 0.5 * ds * dyds, 0.0, 1.0)
+        dyds_m, dtds_m = rate(mid)
+        t = t + ds * dtds_m
+        y = np.clip(y + ds * dyds_m, 0.0, 1.0)
+    t = np.where(ok, t, np.inf)
+    return t.reshape(T, E)
 
 
 def binary_entropy(p) -> np.ndarray:

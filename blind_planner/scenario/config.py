@@ -40,7 +40,7 @@ DEFAULTS: dict[str, Any] = {
     "goal_changes": [],
     "target_tolerance": 0.2,
     "partition": {"coarse_size": 4.0, "h_min": 1.0},
-    # uncertified_facets (docs/ARCHITECTURE.md §4.11): explore (ours: a facet of an identified tile that
+    # uncertified_facets (docs/ARCHITECTURE.md §4.6): explore (ours: a facet of an identified tile that
     # the fit reaches but cannot certify is an uncertain transition, priced like an unvisited tile's) |
     # exclude (the paper: an identified tile keeps its certified facets only).
     "exploration": {"C_u": 8.0, "beta_u": 0.4, "p_prior": 0.5, "uncertified_facets": "explore"},
@@ -81,7 +81,11 @@ DEFAULTS: dict[str, Any] = {
         # (no_policy naming the risky blind actions; docs/ARCHITECTURE.md §4.8). 0 accepts every policy.
         "min_success_probability": 0.9,
     },
-    "reachability": {"exit_margin": 0.05, "side_margin": 0.05, "bounds_reference": "intersection"},
+    # edge_time: bound (an observed certified edge costs the paper's exit-time bound (beta - alpha) / c_1,
+    # §III-C) | nominal (the identified model's closed-loop crossing time under the reach law,
+    # blind_planner.reach.edge_weights.nominal_crossing_time; docs/ARCHITECTURE.md §4.6).
+    "reachability": {"exit_margin": 0.05, "side_margin": 0.05, "bounds_reference": "intersection",
+                     "edge_time": "bound"},
     # noise_model: auto (the position fit once the poses turn out noisy) | none (finite differences only);
     # max_velocity_error (m/s) and max_noisy_steps: readiness of the position fit
     # (blind_planner.models.identification, docs/ARCHITECTURE.md §4.3).
@@ -159,6 +163,7 @@ _ENUMS = {
     "risk.schedule": ("robust", "paper"),
     "risk.blind_time": ("mean", "quantile", "margin"),
     "reachability.bounds_reference": ("intersection", "nearest"),
+    "reachability.edge_time": ("bound", "nominal"),
     "sim.tracking": ("kinematic", "dynamic"),
     "identification.noise_model": ("auto", "none"),
     "identification.bootstrap": ("handover", "return", "start_tile"),

@@ -1,7 +1,7 @@
 """Evaluation oracle: what the simulator's TRUE dynamics allow in a scenario (never used by the planner).
 
 ``python -m blind_planner.tools.oracle --scenario FILE [--set KEY=VALUE ...] [--partition initial|finest]
-[--cells N] [--json]`` answers two questions that tell a planner failure from an impossible scenario
+[--cells N] [--lp-cells N] [--json]`` answers two questions that tell a planner failure from an impossible scenario
 (docs/ARCHITECTURE.md §7.4):
 
 (a) **Does the tile abstraction admit a path from the start tile to the target tile?** Every facet of
@@ -19,7 +19,8 @@
     the start to tiles that are not, those leading to a tile from which the target is reachable first.
 (b) **A lower bound on the continuous minimum time** from the start into the target tolerance ball,
     from the true velocity sets ``V(x) = {f(x) + g(x) u : u in the input box}``
-    (:func:`min_time_lower_bound`; why it is a lower bound is in its docstring).
+    (:func:`min_time_lower_bound`; why it is a lower bound is in its docstring), and an upper bound
+    from a trajectory of the true dynamics (:func:`achievable_time`) that brackets it.
 (c) **Can a learner keep the start?** Whether the drift alone over the first ``m`` control periods
     (the periods before any method that does not know ``g`` can be sure its input opposes the drift)
     keeps the robot in the workspace (:func:`start_learnability`; the argument is in its docstring).
@@ -36,12 +37,13 @@ import sys
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.optimize import linprog
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from blind_planner.abstraction.builder import AbstractionBuilder
 from blind_planner.errors import ConfigError, ShapeError
-from blind_planner.geometry.boxes import Box, barycentric_weights, kuhn_permutations
+from blind_planner.geometry.boxes import Box, barycentric_weights, kuhn_permutations, unit_barycentric_weights
 from blind_planner.geometry.partition import Partition
 from blind_planner.models.ode import rk4
 from blind_planner.models.true_dynamics import ControlAffineDynamics, true_affine_linearisation
@@ -61,6 +63,13 @@ DEFAULT_BANDS = 1000
 #: node reachable (a finite, continuous potential); regions that need it add nothing to the bound
 #: since their velocity along the potential's gradient is at most this.
 SPEED_FLOOR = 1e-3
+#: Grid cells along the longest axis of the linear programme's potential (:func:`lp_potential`; 0: none).
+#: 40 (nodes 0.4 m apart on the case study) solve in about 7 s there with HiGHS' interior point method and
+#: give 1.6-1.9x the Dijkstra potential's bound on routes against the drift (docs/ARCHITECTURE.md §7.4);
+#: 80 give about 10 % more in about 20x the time.
+DEFAULT_LP_CELLS = 40
+#: Box on the linear programme's node values (s): keeps it bounded when the target cannot be reached.
+LP_PHI_MAX = 1.0e5
 
 
 def identify_with_true_models(builder: AbstractionBuilder, dynamics: ControlAffineDynamics,
@@ -274,10 +283,12 @@ def speed_along(F: np.ndarray, G: np.ndarray, d: np.ndarray, input_box: Box) -> 
 
 @dataclass(frozen=True)
 class TimeBound:
-    """(b): ``lower_bound_s``, the larger of the potential's and the directions' bounds (inf: no trajectory).
+    """(b): ``lower_bound_s``, the largest of the potentials' and the directions' bounds (inf: no trajectory).
 
-    ``potential_bound_s`` from the Dijkstra potential, ``direction_bound_s`` from the best linear potential
-    ``d . x`` (``direction`` d); ``blocked_level_s``: the potential's first band that cannot be crossed.
+    ``potential_bound_s`` from the Dijkstra potential, ``lp_bound_s`` from the linear programme's potential
+    (:func:`lp_potential`; 0 when not computed), ``direction_bound_s`` from the best linear potential
+    ``d . x`` (``direction`` d); ``blocked_level_s``: the Dijkstra potential's first band that cannot be
+    crossed.
     """
 
     lower_bound_s: float
@@ -290,6 +301,10 @@ class TimeBound:
     potential_start_s: float
     potential_end_s: float
     blocked_level_s: float | None
+    lp_bound_s: float = 0.0
+    lp_nodes: int = 0
+    #: the linear programme's potential (for :func:`achievable_time`); None when not computed
+    potential: GridPotential | None = field(default=None, repr=False, compare=False)
 
 
 def _grid(workspace: Box, cells: int) -> tuple[list[np.ndarray], np.ndarray]:
@@ -328,7 +343,7 @@ def _directions(n: int, start: np.ndarray, target: np.ndarray) -> np.ndarray:
 
 def min_time_lower_bound(dynamics: ControlAffineDynamics, workspace: Box, input_box: Box, start, target,
                          tolerance: float, L_df: float, L_g: float, cells: int = DEFAULT_CELLS,
-                         bands: int = DEFAULT_BANDS) -> TimeBound:
+                         bands: int = DEFAULT_BANDS, lp_cells: int = DEFAULT_LP_CELLS) -> TimeBound:
     """A lower bound on the time any trajectory of ``xdot = f(x) + g(x) u`` (u in the input box) that
     stays in ``workspace`` needs from ``start`` into the ball of radius ``tolerance`` about ``target``.
 
@@ -342,7 +357,7 @@ def min_time_lower_bound(dynamics: ControlAffineDynamics, workspace: Box, input_
     lasts at least ``(l_{k+1} - l_k) / S_k`` with ``S_k`` the largest ``sigma_S`` over cells meeting the
     band (if ``S_k <= 0`` the band cannot be crossed: the bound is infinite). Summing gives
     ``T >= sum_k (l_{k+1} - l_k) / S_k`` for every such ``phi``; refining the bands only raises it, and
-    it is tight when ``phi`` is near the minimum-time function (``sigma_S`` near 1). Two families:
+    it is tight when ``phi`` is near the minimum-time function (``sigma_S`` near 1). Three families:
 
     * the *potential*: a Dijkstra approximation of the minimum-time function from the start on a grid
       (16-neighbour stencil in the plane, 26 in space; each edge at the smaller of its end points'
@@ -350,6 +365,10 @@ def min_time_lower_bound(dynamics: ControlAffineDynamics, workspace: Box, input_
       potential takes the support function along the edge instead, the larger bound is kept),
       interpolated on the grid's Kuhn simplices. Its interpolation overshoots where the minimum-time
       function has kinks across the simplices, so its ``sigma_S`` reach 1.3-3 there;
+    * the *programme's* potential (:func:`lp_potential`, on a grid of ``lp_cells``; 0 skips it): the best
+      one on that grid under a sufficient condition for every ``sigma_S <= 1``, the largest of the three
+      on routes against the drift (docs/ARCHITECTURE.md §7.4); computed only where the Dijkstra bound is
+      finite;
     * *linear* potentials ``phi = d . x`` (:func:`_directions`), whose bands are slabs: exact for constant
       dynamics and near-exact for straight optimal paths.
 
@@ -359,7 +378,7 @@ def min_time_lower_bound(dynamics: ControlAffineDynamics, workspace: Box, input_
     its vertices) and ``max ||Df||`` over the nodes plus ``L_df R``: rigorous given the scenario's
     Lipschitz constants. ``phi_end``: for the potential, the smallest node value within ``tolerance``
     plus a cell diagonal of the target (those nodes hold every vertex of every simplex meeting the
-    ball); for ``d . x``, ``d . target - tolerance``. The result is the larger of the two bounds.
+    ball); for ``d . x``, ``d . target - tolerance``. The result is the largest of the bounds.
     """
     start = np.asarray(start, dtype=float).reshape(-1)
     target = np.asarray(target, dtype=float).reshape(-1)
@@ -367,12 +386,7 @@ def min_time_lower_bound(dynamics: ControlAffineDynamics, workspace: Box, input_
     if start.shape != (n,) or target.shape != (n,):
         raise ShapeError(f"min_time_lower_bound: start and target must have shape ({n},), got "
                          f"{start.shape} and {target.shape}")
-    axes, h = _grid(workspace, cells)
-    X = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, n)
-    F, G = dynamics.f(X), dynamics.g(X)
-    R = 0.5 * float(np.linalg.norm(h))
-    jac = dynamics.jacobian_f(X)
-    lip = float(np.max(np.linalg.norm(jac, ord=2, axis=(-2, -1)))) + L_df * R + L_g * input_norm_max(input_box)
+    axes, h, X, F, G, R, lip = _grid_data(dynamics, workspace, input_box, cells, L_df, L_g)
     pot, phi_start, phi_end, blocked = max(
         (_potential_bound(X, F, G, axes, h, input_box, start, target, tolerance, lip * R, bands, speed)
          for speed in (speed_along, support)), key=lambda r: r[0])
@@ -381,8 +395,31 @@ def min_time_lower_bound(dynamics: ControlAffineDynamics, workspace: Box, input_
         lb = _direction_bound(X, F, G, d, h, R, input_box, start, target, tolerance, lip * R)
         if lb > best:
             best, best_d = lb, d
-    return TimeBound(float(max(pot, best)), float(pot), float(best), best_d.tolist(), h.tolist(), X.shape[0],
-                     bands, phi_start, phi_end, blocked)
+    lp, lp_nodes, potential = 0.0, 0, None
+    if lp_cells > 0 and math.isfinite(pot):
+        axes_l, h_l, X_l, F_l, G_l, R_l, lip_l = _grid_data(dynamics, workspace, input_box, lp_cells, L_df, L_g)
+        phi = lp_potential(X_l, F_l, G_l, axes_l, h_l, input_box, start, target, tolerance, lip_l * R_l)
+        if phi is not None:
+            lp = _band_bound(phi, X_l, F_l, G_l, axes_l, h_l, input_box, start, target, tolerance, lip_l * R_l,
+                             bands)[0]
+            potential = GridPotential(axes_l, h_l, phi)
+        lp_nodes = X_l.shape[0]
+    return TimeBound(float(max(pot, best, lp)), float(pot), float(best), best_d.tolist(), h.tolist(), X.shape[0],
+                     bands, phi_start, phi_end, blocked, float(lp), lp_nodes, potential)
+
+
+def _grid_data(dynamics: ControlAffineDynamics, workspace: Box, input_box: Box, cells: int, L_df: float,
+               L_g: float):
+    """The grid of :func:`_grid` with the true ``f``, ``g`` at its nodes, ``R`` (half a cell diagonal) and the
+    Lipschitz rate ``lip`` of the velocity set (``max ||Df||`` over the nodes ``+ L_df R + L_g max ||u||``)."""
+    n = workspace.n
+    axes, h = _grid(workspace, cells)
+    X = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, n)
+    F, G = dynamics.f(X), dynamics.g(X)
+    R = 0.5 * float(np.linalg.norm(h))
+    jac = dynamics.jacobian_f(X)
+    lip = float(np.max(np.linalg.norm(jac, ord=2, axis=(-2, -1)))) + L_df * R + L_g * input_norm_max(input_box)
+    return axes, h, X, F, G, R, lip
 
 
 def _direction_bound(X, F, G, d, h, R, input_box, start, target, tolerance, lip_r) -> float:
@@ -426,10 +463,20 @@ def _potential_bound(X, F, G, axes, h, input_box, start, target, tolerance, lip_
         cols.append(dst)
         weights.append(length / np.maximum(speed, SPEED_FLOOR))
     graph = csr_matrix((np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols))), shape=(N, N))
-    lo_ws = np.array([a[0] for a in axes])
     source = int(np.argmin(np.linalg.norm(X - start, axis=1)))
     phi = dijkstra(graph, directed=True, indices=source)
     phi = np.where(np.isfinite(phi), phi, np.max(phi[np.isfinite(phi)]))
+    return _band_bound(phi, X, F, G, axes, h, input_box, start, target, tolerance, lip_r, bands)
+
+
+def _band_bound(phi, X, F, G, axes, h, input_box, start, target, tolerance, lip_r, bands):
+    """The band bound of :func:`min_time_lower_bound` for any potential ``phi`` (N,) at the grid nodes,
+    interpolated on the grid's Kuhn simplices: ``(bound, phi(start), phi_end, blocked level or None)``.
+    Rigorous whatever ``phi`` is (a solver's inexact answer included): its ``sigma_S`` are computed here."""
+    n = X.shape[1]
+    counts = [a.size for a in axes]
+    index = np.arange(X.shape[0]).reshape(counts)
+    lo_ws = np.array([a[0] for a in axes])
     corner = np.clip(np.floor((start - lo_ws) / h), 0, np.array(counts) - 2).astype(int)
     cell = Box(lo_ws + h * corner, lo_ws + h * (corner + 1))
     bits = np.array([[(j >> a) & 1 for a in range(n)] for j in range(2**n)])
@@ -470,6 +517,161 @@ def _potential_bound(X, F, G, axes, h, input_box, start, target, tolerance, lip_
             sup[k] = float(np.max(sigma[:upto][meets]))
     total, bad = _band_sum(levels, sup)
     return total, phi_start, phi_end, None if bad is None else float(levels[bad])
+
+
+def lp_potential(X, F, G, axes, h, input_box: Box, start, target, tolerance: float, lip_r: float) -> np.ndarray | None:
+    """The grid potential ``phi`` (N,) with the largest ``phi_end - phi(start)`` (``phi_end`` the smallest
+    value at the nodes within ``tolerance`` plus a cell diagonal of the target, as in :func:`_band_bound`)
+    under a sufficient condition for every ``sigma_S <= 1`` (:func:`min_time_lower_bound`): a linear
+    programme, solved with HiGHS.
+
+    ``phi`` is affine on the grid's Kuhn simplices; on simplex ``S`` its gradient ``p_S`` is linear in the
+    node values, and ``sigma_S <= 1`` holds if ``p_S . (f(v) + g(v) u_c) + lip_r ||p_S||_1 <= 1`` at the
+    simplex's vertices ``v`` and the input box's corners ``u_c`` (the support function of a box's image is
+    attained at a corner; ``||p||_1 >= ||p||_2`` through ``||p||_1 <= sum a_i``, ``a_i >= |p_i|``). Then
+    ``phi`` is a subsolution of the minimum-time problem and the difference is a lower bound; the caller
+    recomputes the bound from ``phi`` with :func:`_band_bound`, so it holds whatever the solver's accuracy.
+    The Dijkstra potential is one guess of such a ``phi`` (its ``sigma_S`` reach 1.3-3 at its kinks); this
+    is the best one under the condition. None if the solver returns no point. Rows: ``(n + 1) 2^m + 2n`` per simplex.
+    """
+    N, n = X.shape
+    counts = [a.size for a in axes]
+    index = np.arange(N).reshape(counts)
+    m = input_box.n
+    corners = np.where(np.array([[(j >> a) & 1 for a in range(m)] for j in range(2**m)], bool),
+                       input_box.hi, input_box.lo)                                   # (2^m, m)
+    W = F[:, None, :] + np.einsum("pij,cj->pci", G, corners)                        # (N, 2^m, n)
+    cells_idx = np.stack(np.meshgrid(*[np.arange(c - 1) for c in counts], indexing="ij"), -1).reshape(-1, n)
+    strides = np.array([int(np.prod(counts[a + 1:])) for a in range(n)])
+    base = cells_idx @ strides
+    C = base.size
+    rows, cols, vals, rhs = [], [], [], []
+    n_rows = 0
+    n_aux = 0
+    for perm in kuhn_permutations(n):
+        verts = [base]
+        for a in perm:
+            verts.append(verts[-1] + strides[a])
+        V = np.stack(verts, axis=1)                                                  # (C, n+1)
+        D = np.zeros((n, n + 1))                                                     # p = D phi[V]
+        for k, a in enumerate(perm):
+            D[a, k + 1], D[a, k] = 1.0 / h[a], -1.0 / h[a]
+        aux = N + n_aux + np.arange(C)[:, None] * n + np.arange(n)[None, :]          # (C, n) columns of a
+        n_aux += C * n
+        for a in range(n):                                                          # +-p_a - a_a <= 0
+            for sign in (1.0, -1.0):
+                r = n_rows + np.arange(C)
+                n_rows += C
+                rows += [np.repeat(r, n + 1), r]
+                cols += [V.ravel(), aux[:, a]]
+                vals += [np.tile(sign * D[a], C), np.full(C, -1.0)]
+                rhs.append(np.zeros(C))
+        for j in range(n + 1):                                                      # p . w + lip_r sum a <= 1
+            for c in range(2**m):
+                r = n_rows + np.arange(C)
+                n_rows += C
+                coef = W[V[:, j], c] @ D                                             # (C, n+1)
+                rows += [np.repeat(r, n + 1), np.repeat(r, n)]
+                cols += [V.ravel(), aux.ravel()]
+                vals += [coef.ravel(), np.full(C * n, lip_r)]
+                rhs.append(np.ones(C))
+    z = N + n_aux
+    near = np.flatnonzero(np.linalg.norm(X - target, axis=1) <= tolerance + float(np.linalg.norm(h)) + 1e-12)
+    r = n_rows + np.arange(near.size)
+    n_rows += near.size
+    rows += [r, r]
+    cols += [np.full(near.size, z), near]
+    vals += [np.ones(near.size), -np.ones(near.size)]
+    rhs.append(np.zeros(near.size))
+    A = csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n_rows, z + 1))
+    lo_ws = np.array([a[0] for a in axes])
+    corner = np.clip(np.floor((start - lo_ws) / h), 0, np.array(counts) - 2).astype(int)
+    cell = Box(lo_ws + h * corner, lo_ws + h * (corner + 1))
+    bits = np.array([[(j >> a) & 1 for a in range(n)] for j in range(2**n)])
+    obj = np.zeros(z + 1)
+    obj[z] = -1.0
+    np.add.at(obj, np.array([index[tuple(corner + b)] for b in bits]), barycentric_weights(cell, start))
+    bounds = [(-LP_PHI_MAX, LP_PHI_MAX)] * N + [(0.0, None)] * n_aux + [(None, None)]
+    res = linprog(obj, A_ub=A, b_ub=np.concatenate(rhs), bounds=bounds, method="highs-ipm")
+    return None if res.x is None else np.asarray(res.x[:N])
+
+
+@dataclass(frozen=True)
+class GridPotential:
+    """A potential given by its values ``phi`` (N,) at the nodes of a grid (``axes``, spacing ``h``),
+    affine on the grid's Kuhn simplices; calling it interpolates at points ``x`` (k, n) -> (k,)."""
+
+    axes: list
+    h: np.ndarray
+    phi: np.ndarray
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        x = np.atleast_2d(np.asarray(x, dtype=float))
+        counts = np.array([a.size for a in self.axes])
+        lo = np.array([a[0] for a in self.axes])
+        corner = np.clip(np.floor((x - lo) / self.h), 0, counts - 2).astype(int)
+        n = x.shape[1]
+        strides = np.array([int(np.prod(counts[a + 1:])) for a in range(n)])
+        bits = np.array([[(j >> a) & 1 for a in range(n)] for j in range(2**n)])     # (2^n, n)
+        nodes = (corner[:, None, :] + bits[None]) @ strides                         # (k, 2^n)
+        w = unit_barycentric_weights((x - (lo + corner * self.h)) / self.h)
+        return np.sum(w * self.phi[nodes], axis=1)
+
+
+#: Control period (s) and input grid (points per input axis) of :func:`achievable_time`'s trajectories.
+ACHIEVABLE_DT = 0.01
+ACHIEVABLE_GRID = 11
+#: A run of :func:`achievable_time` that gains nothing for this long (s) is abandoned.
+ACHIEVABLE_STALL_S = 2.0
+
+
+def achievable_time(dynamics: ControlAffineDynamics, workspace: Box, input_box: Box, start, target,
+                    tolerance: float, potential: GridPotential | None = None, t_max: float = 300.0,
+                    dt: float = ACHIEVABLE_DT, grid: int = ACHIEVABLE_GRID) -> float:
+    """The time (s) a trajectory of the TRUE dynamics takes from ``start`` into the tolerance ball: an upper
+    bound on the minimum time (``inf`` if no run arrives within ``t_max``), to bracket it with the lower bound.
+
+    Inputs from a ``grid``-per-axis grid of the input box, held for ``dt`` (RK4), chosen each period by a
+    one-step lookahead among those that stay in the workspace: the end point nearest the target
+    (*greedy*), and, given ``potential`` (the linear programme's, :func:`lp_potential`), the largest
+    potential until within four of its cell diagonals of the target, greedy from there (*ascent*: it
+    follows the subsolution that gives the lower bound, so it finds the detours against the drift that
+    greedy misses). The faster of the two; a run that gains nothing for :data:`ACHIEVABLE_STALL_S` is
+    abandoned (the potential's maximum need not lie at the target, and greedy stalls behind walls of
+    drift). The workspace is checked at the end of each period, arrival at each period's end, so the
+    time reported is that of a real sampled trajectory or later. Sampled-data control with full
+    knowledge of ``f`` and ``g``: evaluation only.
+    """
+    start = np.asarray(start, dtype=float).reshape(-1)
+    target = np.asarray(target, dtype=float).reshape(-1)
+    axes_u = [np.linspace(lo, hi, grid) for lo, hi in zip(input_box.lo, input_box.hi)]
+    inputs = np.stack(np.meshgrid(*axes_u, indexing="ij"), -1).reshape(-1, input_box.n)
+    near = 4.0 * float(np.linalg.norm(potential.h)) if potential is not None else math.inf
+
+    def rhs(y: np.ndarray) -> np.ndarray:
+        return dynamics.f(y) + np.einsum("kij,kj->ki", dynamics.g(y), inputs)
+
+    def run(use_potential: bool) -> float:
+        x, t = start.copy(), 0.0
+        phase, best, best_t = None, -math.inf, 0.0
+        while np.linalg.norm(x - target) > tolerance:
+            if t >= t_max or t - best_t > ACHIEVABLE_STALL_S:
+                return math.inf
+            ascent = use_potential and np.linalg.norm(x - target) > near
+            if ascent != phase:                       # a new phase measures its own progress
+                phase, best, best_t = ascent, -math.inf, t
+            ends = rk4(rhs, np.broadcast_to(x, (inputs.shape[0], x.size)), dt)
+            inside = np.all((ends >= workspace.lo) & (ends <= workspace.hi), axis=1)
+            if not np.any(inside):
+                return math.inf
+            value = potential(ends) if ascent else -np.linalg.norm(ends - target, axis=1)
+            k = int(np.argmax(np.where(inside, value, -math.inf)))
+            x, t = ends[k], t + dt
+            if value[k] > best + 1e-9:
+                best, best_t = float(value[k]), t
+        return t
+
+    return float(min([run(False)] + ([run(True)] if potential is not None else [])))
 
 
 # --------------------------------------------------------------------------------------------
@@ -539,7 +741,7 @@ def _finite(v: float) -> float | None:
 
 
 def oracle(scenario: Scenario, partition: str = "initial", cells: int = DEFAULT_CELLS,
-           bands: int = DEFAULT_BANDS) -> dict:
+           bands: int = DEFAULT_BANDS, lp_cells: int = DEFAULT_LP_CELLS) -> dict:
     """Both answers for ``scenario`` as a JSON-ready dict (see the module docstring)."""
     dyn = scenario.dynamics()
     part = scenario_partition(scenario, partition)
@@ -547,7 +749,10 @@ def oracle(scenario: Scenario, partition: str = "initial", cells: int = DEFAULT_
     path = tile_path(cert, part.locate(scenario.start), part.locate(scenario.target))
     tb = min_time_lower_bound(dyn, scenario.workspace, scenario.input_box, scenario.start, scenario.target,
                               float(scenario["target_tolerance"]), float(scenario["lipschitz.L_df"]),
-                              float(scenario["lipschitz.L_g"]), cells=cells, bands=bands)
+                              float(scenario["lipschitz.L_g"]), cells=cells, bands=bands, lp_cells=lp_cells)
+    reach = achievable_time(dyn, scenario.workspace, scenario.input_box, scenario.start, scenario.target,
+                            float(scenario["target_tolerance"]), tb.potential) if math.isfinite(tb.lower_bound_s) \
+        else math.inf
     return {
         "scenario": scenario["name"], "partition": partition, "tiles": len(cert.ids),
         "certified_facets": int(cert.feasible.sum()),
@@ -557,8 +762,10 @@ def oracle(scenario: Scenario, partition: str = "initial", cells: int = DEFAULT_
         "path_time_bound_s": _finite(path.path_time_bound_s),
         "blocking_facets": path.blocking_facets,
         "min_time_lower_bound_s": _finite(tb.lower_bound_s),
+        "achievable_time_s": _finite(reach),
         "time_bound": {"potential_bound_s": _finite(tb.potential_bound_s),
                        "direction_bound_s": _finite(tb.direction_bound_s), "direction": tb.direction,
+                       "lp_bound_s": _finite(tb.lp_bound_s), "lp_nodes": tb.lp_nodes,
                        "grid_h": tb.grid_h, "nodes": tb.nodes, "bands": tb.bands,
                        "potential_start_s": tb.potential_start_s, "potential_end_s": tb.potential_end_s,
                        "blocked_at_level_s": tb.blocked_level_s},
@@ -594,10 +801,13 @@ def format_report(rep: dict) -> str:
     def sec(v):
         return "inf" if v is None else f"{v:.3f} s"
 
+    programme = "not computed" if not tb["lp_nodes"] else sec(tb["lp_bound_s"]) if tb["lp_bound_s"] else "no solution"
     lines.append(f"continuous minimum time >= {'inf (no trajectory)' if lb is None else sec(lb)} "
-                 f"(potential {sec(tb['potential_bound_s'])}, best direction "
+                 f"(potential {sec(tb['potential_bound_s'])}, programme {programme}, best direction "
                  f"({', '.join(f'{v:.2f}' for v in tb['direction'])}) {sec(tb['direction_bound_s'])}; "
                  f"grid h {', '.join(f'{v:.3f}' for v in tb['grid_h'])} m, {tb['nodes']} nodes)")
+    lines.append(f"continuous minimum time <= {sec(rep['achievable_time_s'])} (a trajectory of the true dynamics, "
+                 f"inputs held {ACHIEVABLE_DT:g} s)")
     sl = rep["start_learnability"]
     lines.append(f"start {'LEARNABLE' if sl['learnable'] else 'NOT LEARNABLE'}: the drift alone over the first "
                  f"{sl['periods']} control periods ({sl['duration_s']:.3f} s) "
@@ -616,14 +826,19 @@ def main(argv=None) -> int:
                         help="initial: the planner's initial partition (default); finest: every tile at h_min")
     parser.add_argument("--cells", type=int, default=DEFAULT_CELLS,
                         help=f"grid cells along the longest axis for the time bound (default {DEFAULT_CELLS})")
+    parser.add_argument("--lp-cells", type=int, default=DEFAULT_LP_CELLS,
+                        help="grid cells of the linear programme's potential (0: skip it; default "
+                             f"{DEFAULT_LP_CELLS}, about 7 s on the case study)")
     parser.add_argument("--json", action="store_true", help="print JSON instead of the table")
     args = parser.parse_args(argv)
+    if args.cells < 2 or args.lp_cells < 0:
+        parser.error(f"--cells must be >= 2 and --lp-cells >= 0, got {args.cells} and {args.lp_cells}")
     try:
         scenario = Scenario.load(args.scenario, args.overrides)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    rep = oracle(scenario, args.partition, cells=args.cells)
+    rep = oracle(scenario, args.partition, cells=args.cells, lp_cells=args.lp_cells)
     print(json.dumps(rep, indent=2) if args.json else format_report(rep))
     return 0
 

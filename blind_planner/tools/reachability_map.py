@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from blind_planner.geometry.boxes import Box, barycentric_weights
+from blind_planner.geometry.boxes import Box, barycentric_weights, unit_barycentric_weights
 from blind_planner.models.true_dynamics import ControlAffineDynamics, true_affine_linearisation
 from blind_planner.reach.edge_weights import certified_time_bound
 from blind_planner.reach.facet import FacetReachability, ModelBatch, facet_reachability, tile_remainder
@@ -31,27 +31,6 @@ FACET_LETTERS = ("L", "R", "D", "U")
 # --------------------------------------------------------------------------------------------
 # Vectorised piecewise-affine interpolation and the true-closed-loop check
 # --------------------------------------------------------------------------------------------
-
-
-def unit_barycentric_weights(y: np.ndarray) -> np.ndarray:
-    """Kuhn-triangulation barycentric weights ``(N, 2^n)`` of points ``y`` ``(N, n)`` in the unit cube.
-
-    Vectorised twin of :func:`geometry.barycentric_weights` (same clamping and tie-breaking); the
-    weights depend only on the normalised coordinates, so one table serves every tile.
-    """
-    y = np.clip(np.atleast_2d(np.asarray(y, dtype=float)), 0.0, 1.0)
-    N, n = y.shape
-    perm = np.argsort(-y, axis=1, kind="stable")
-    ys = np.take_along_axis(y, perm, axis=1)
-    lam = np.empty((N, n + 1))
-    lam[:, 0] = 1.0 - ys[:, 0]
-    lam[:, 1:-1] = ys[:, :-1] - ys[:, 1:]
-    lam[:, -1] = ys[:, -1]
-    idx = np.zeros((N, n + 1), dtype=np.intp)
-    idx[:, 1:] = np.cumsum(1 << perm, axis=1)
-    w = np.zeros((N, 2**n))
-    np.add.at(w, (np.repeat(np.arange(N), n + 1), idx.ravel()), lam.ravel())
-    return w
 
 
 def _unit_grid(n: int, g: int) -> np.ndarray:

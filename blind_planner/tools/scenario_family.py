@@ -1,7 +1,8 @@
 """A seeded family of random scenarios for one dynamics, screened by the oracle and flown in process.
 
 ``python -m blind_planner.tools.scenario_family --base config/case_study.yaml --count N --seed S --out DIR
-[--lambdas 1 300] [--jobs 1] [--set KEY=VALUE ...] [--partition initial|finest] [--cells N] [--only ID ...]
+[--lambdas 1 300] [--jobs 1] [--set KEY=VALUE ...] [--partition initial|finest] [--cells N] [--lp-cells N]
+[--only ID ...]
 [--folders]`` (``--out DIR --summary-only`` recomputes the summary of an existing table; ``--only 000 013`` flies
 only those scenarios of the family, ``--folders`` writes a run folder per run under ``DIR/runs/``;
 docs/ARCHITECTURE.md §7.5; issue 11 item 6):
@@ -53,7 +54,9 @@ from blind_planner.run.recording import write_json_atomic
 from blind_planner.scenario.config import Scenario, apply_overrides, read_yaml
 from blind_planner.tools.oracle import (
     DEFAULT_CELLS,
+    DEFAULT_LP_CELLS,
     PARTITIONS,
+    achievable_time,
     certify_true_tiles,
     min_time_lower_bound,
     scenario_partition,
@@ -80,10 +83,12 @@ MAX_ATTEMPTS = 400
 DIRECTIONS = ("against", "with")
 CSV_COLUMNS = ("scenario_id", "direction", "start", "target", "blind_box", "lambda", "result", "failure_reason",
                "traversal_time_s", "blind_time_s", "blind_tiles_entered", "unintended_transitions",
-               "oracle_time_bound_s", "ratio", "oracle_path_time_bound_s", "sim_time_s", "wall_time_s")
+               "oracle_time_bound_s", "ratio", "oracle_path_time_bound_s", "sim_time_s", "wall_time_s",
+               "oracle_achievable_s", "ratio_achievable")
 #: Numeric columns of family.csv (read back as floats).
 NUMERIC_COLUMNS = ("lambda", "traversal_time_s", "blind_time_s", "blind_tiles_entered", "unintended_transitions",
-                   "oracle_time_bound_s", "ratio", "oracle_path_time_bound_s", "sim_time_s", "wall_time_s")
+                   "oracle_time_bound_s", "ratio", "oracle_path_time_bound_s", "sim_time_s", "wall_time_s",
+                   "oracle_achievable_s", "ratio_achievable")
 
 
 @dataclass(frozen=True)
@@ -99,6 +104,9 @@ class FamilyScenario:
     oracle_path_time_bound_s: float
     attempts: int
     raw: dict
+    #: an achievable time under the true dynamics (tools.oracle.achievable_time): the minimum time lies
+    #: between the bound and this
+    oracle_achievable_s: float = math.inf
 
 
 def mean_drift(scenario: Scenario, points_per_axis: int = 33) -> np.ndarray:
@@ -147,25 +155,31 @@ def _rounded(v) -> list:
 
 
 def oracle_figures(scenario: Scenario, partition: str = "initial", cells: int = DEFAULT_CELLS,
-                   dynamics: ControlAffineDynamics | None = None) -> dict:
-    """The oracle's tile-path answer and, only for a feasible path, its minimum-time lower bound.
-    ``dynamics``: the scenario's true dynamics, if already compiled (built from the scenario otherwise)."""
+                   dynamics: ControlAffineDynamics | None = None, lp_cells: int = DEFAULT_LP_CELLS) -> dict:
+    """The oracle's tile-path answer and, only for a feasible path, its minimum-time lower bound and an
+    achievable time (``achievable_time_s``; inf without a path). ``dynamics``: the scenario's true
+    dynamics, if already compiled (built from the scenario otherwise)."""
     dyn = scenario.dynamics() if dynamics is None else dynamics
     part = scenario_partition(scenario, partition)
     cert = certify_true_tiles(scenario, part, dyn)
     path = tile_path(cert, part.locate(scenario.start), part.locate(scenario.target))
-    out = {"feasible": path.feasible, "path_time_bound_s": path.path_time_bound_s, "time_bound_s": math.inf}
+    out = {"feasible": path.feasible, "path_time_bound_s": path.path_time_bound_s, "time_bound_s": math.inf,
+           "achievable_time_s": math.inf}
     if path.feasible:
-        out["time_bound_s"] = min_time_lower_bound(
-            dyn, scenario.workspace, scenario.input_box, scenario.start, scenario.target,
-            float(scenario["target_tolerance"]), float(scenario["lipschitz.L_df"]),
-            float(scenario["lipschitz.L_g"]), cells=cells).lower_bound_s
+        tol = float(scenario["target_tolerance"])
+        tb = min_time_lower_bound(dyn, scenario.workspace, scenario.input_box, scenario.start, scenario.target,
+                                  tol, float(scenario["lipschitz.L_df"]), float(scenario["lipschitz.L_g"]),
+                                  cells=cells, lp_cells=lp_cells)
+        out["time_bound_s"] = tb.lower_bound_s
+        if math.isfinite(tb.lower_bound_s):
+            out["achievable_time_s"] = achievable_time(dyn, scenario.workspace, scenario.input_box, scenario.start,
+                                                       scenario.target, tol, tb.potential)
     return out
 
 
 def generate_family(base_raw: dict, count: int, seed: int, partition: str = "initial",
                     cells: int = DEFAULT_CELLS, max_attempts: int = MAX_ATTEMPTS,
-                    on_scenario=None) -> tuple[list[FamilyScenario], dict]:
+                    on_scenario=None, lp_cells: int = DEFAULT_LP_CELLS) -> tuple[list[FamilyScenario], dict]:
     """``count`` oracle-feasible scenarios for the base scenario's dynamics, from ``seed``; and the counts
     of refused candidates by reason. Slot ``i`` wants direction ``DIRECTIONS[i % 2]``; raises
     :class:`RuntimeError` if a slot finds none in ``max_attempts`` draws."""
@@ -200,12 +214,13 @@ def generate_family(base_raw: dict, count: int, seed: int, partition: str = "ini
             if not start_learnability(dyn, ws, scenario.start, float(scenario["control.rate_hz"])).learnable:
                 refused["unlearnable_start"] += 1
                 continue
-            fig = oracle_figures(scenario, partition, cells, dyn)
+            fig = oracle_figures(scenario, partition, cells, dyn, lp_cells)
             if not fig["feasible"] or not math.isfinite(fig["time_bound_s"]):
                 refused["oracle_infeasible"] += 1
                 continue
             member = FamilyScenario(f"{i:03d}", direction, raw["start"], raw["target"], box,
-                                    float(fig["time_bound_s"]), float(fig["path_time_bound_s"]), attempt, raw)
+                                    float(fig["time_bound_s"]), float(fig["path_time_bound_s"]), attempt, raw,
+                                    float(fig["achievable_time_s"]))
             family.append(member)
             if on_scenario is not None:
                 on_scenario(member)
@@ -231,9 +246,12 @@ def _run_one(raw: dict, lam: float, folder: str | None = None) -> dict:
 
 
 def table_row(member: FamilyScenario, lam: float, run: dict) -> dict:
-    """One family.csv row; ``ratio`` = traversal time / oracle bound (successes only)."""
+    """One family.csv row; ``ratio`` = traversal time / oracle bound, ``ratio_achievable`` = traversal time /
+    the oracle's achievable time (successes only; the minimum time lies between the two)."""
     trav = run["traversal_time_s"]
     ratio = None if trav is None or member.oracle_time_bound_s <= 0 else trav / member.oracle_time_bound_s
+    reach = member.oracle_achievable_s
+    ratio_reach = None if trav is None or not 0 < reach < math.inf else trav / reach
     return {"scenario_id": member.scenario_id, "direction": member.direction, "start": json.dumps(member.start),
             "target": json.dumps(member.target), "blind_box": json.dumps(member.blind_box), "lambda": lam,
             "result": run["result"], "failure_reason": run["failure_reason"] or "", "traversal_time_s": trav,
@@ -242,7 +260,9 @@ def table_row(member: FamilyScenario, lam: float, run: dict) -> dict:
             "oracle_time_bound_s": round(member.oracle_time_bound_s, 4),
             "ratio": None if ratio is None else round(ratio, 3),
             "oracle_path_time_bound_s": round(member.oracle_path_time_bound_s, 4),
-            "sim_time_s": run["sim_time_s"], "wall_time_s": run["wall_time_s"]}
+            "sim_time_s": run["sim_time_s"], "wall_time_s": run["wall_time_s"],
+            "oracle_achievable_s": round(reach, 4) if math.isfinite(reach) else None,
+            "ratio_achievable": None if ratio_reach is None else round(ratio_reach, 3)}
 
 
 def summarize(rows: list[dict], lambdas: list[float]) -> dict:
@@ -267,7 +287,10 @@ def summarize(rows: list[dict], lambdas: list[float]) -> dict:
             "failure_reasons": {r["scenario_id"]: f"{r['result']}: {r['failure_reason']}" for r in mine
                                 if r["result"] != "succeeded"},
             "median_traversal_time_s": _median(times), "median_ratio": _median(ratios),
-            "max_ratio": max(ratios) if ratios else None, "by_direction": by_dir}
+            "max_ratio": max(ratios) if ratios else None,
+            "median_ratio_achievable": _median([float(r["ratio_achievable"]) for r in ok
+                                                if r.get("ratio_achievable") not in (None, "")]),
+            "by_direction": by_dir}
     if len(lambdas) >= 2:
         out["lambda_comparison"] = lambda_comparison(rows, float(min(lambdas)), float(max(lambdas)))
     return out
@@ -324,8 +347,10 @@ def format_summary(summary: dict) -> str:
             continue
         rate = "n/a" if s["success_rate"] is None else f"{100 * s['success_rate']:.0f} %"
         med = "n/a" if s["median_ratio"] is None else f"{s['median_ratio']:.2f}"
+        reach = s.get("median_ratio_achievable")
         lines.append(f"lambda {lam}: {s['successes']}/{s['runs']} succeeded ({rate}), median traversal / oracle "
-                     f"bound {med} (median traversal {s['median_traversal_time_s']} s)")
+                     f"bound {med}, / achievable time {'n/a' if reach is None else f'{reach:.2f}'} (median "
+                     f"traversal {s['median_traversal_time_s']} s)")
         for d, sd in s["by_direction"].items():
             lines.append(f"  {d} the drift: {sd['successes']}/{sd['runs']}, median ratio {sd['median_ratio']}")
         for result, n in s["failures"].items():
@@ -412,6 +437,9 @@ def main(argv=None) -> int:
                     help="override one base-scenario value (YAML syntax); repeatable")
     ap.add_argument("--partition", choices=PARTITIONS, default="initial", help="the oracle's partition")
     ap.add_argument("--cells", type=int, default=DEFAULT_CELLS, help="the oracle's time-bound grid")
+    ap.add_argument("--lp-cells", type=int, default=DEFAULT_LP_CELLS,
+                    help="the grid of the oracle's linear-programme potential (0: skip it; about 7 s a kept "
+                         "scenario on the case study)")
     ap.add_argument("--summary-only", action="store_true",
                     help="only recompute the summary of DIR/family.csv (e.g. of a family stopped early)")
     ap.add_argument("--only", nargs="+", default=None, metavar="ID",
@@ -427,6 +455,9 @@ def main(argv=None) -> int:
         ap.error("--base and --count are required (unless --summary-only)")
     if args.count < 1 or args.jobs < 1:
         print("error: --count and --jobs must be at least 1", file=sys.stderr)
+        return 2
+    if args.lp_cells < 0:
+        print(f"error: --lp-cells must be >= 0, got {args.lp_cells}", file=sys.stderr)
         return 2
     try:
         base_raw = read_yaml(args.base)
@@ -447,13 +478,14 @@ def main(argv=None) -> int:
     generated: list[dict] = []
 
     def on_scenario(member: FamilyScenario) -> None:
-        generated.append({k: v for k, v in asdict(member).items() if k != "raw"})
+        generated.append({k: None if isinstance(v, float) and not math.isfinite(v) else v   # JSON has no inf
+                          for k, v in asdict(member).items() if k != "raw"})
         write_json_atomic(out / "scenarios.json", generated)
         log(f"scenario {member.scenario_id} ({member.direction}, {member.attempts} draws): start {member.start} "
             f"target {member.target} box {member.blind_box} oracle bound {member.oracle_time_bound_s:.2f} s")
 
     family, refused = generate_family(base_raw, args.count, args.seed, args.partition, args.cells,
-                                      on_scenario=on_scenario)
+                                      on_scenario=on_scenario, lp_cells=args.lp_cells)
     gen_wall = time.perf_counter() - wall0
     if args.only is not None:
         unknown = sorted(set(args.only) - {m.scenario_id for m in family})
