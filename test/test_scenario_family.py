@@ -30,6 +30,9 @@ def test_generation_is_seeded_and_deterministic(family):
     assert again[1] == family[1]
     other = sf.generate_family(read_yaml(BASE), 2, seed=4, cells=CELLS, lp_cells=LP_CELLS)[0]
     assert [m.start for m in other] != [m.start for m in family[0][:2]]
+    # the time figures of the kept scenarios in two worker processes: the same members, figure for figure
+    parallel = sf.generate_family(read_yaml(BASE), 4, seed=3, cells=CELLS, lp_cells=LP_CELLS, jobs=2)
+    assert parallel == family
 
 
 def test_every_scenario_validates_is_oracle_feasible_and_follows_the_rules(family):

@@ -42,7 +42,7 @@ import sys
 import time
 from collections import Counter
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -155,10 +155,12 @@ def _rounded(v) -> list:
 
 
 def oracle_figures(scenario: Scenario, partition: str = "initial", cells: int = DEFAULT_CELLS,
-                   dynamics: ControlAffineDynamics | None = None, lp_cells: int = DEFAULT_LP_CELLS) -> dict:
-    """The oracle's tile-path answer and, only for a feasible path, its minimum-time lower bound and an
-    achievable time (``achievable_time_s``; inf without a path). ``dynamics``: the scenario's true
-    dynamics, if already compiled (built from the scenario otherwise)."""
+                   dynamics: ControlAffineDynamics | None = None, lp_cells: int = DEFAULT_LP_CELLS,
+                   achievable: bool = True) -> dict:
+    """The oracle's tile-path answer and, only for a feasible path, its minimum-time lower bound and (with
+    ``achievable``) an achievable time (``achievable_time_s``; inf without a path or without
+    ``achievable``). ``dynamics``: the scenario's true dynamics, if already compiled (built from the
+    scenario otherwise)."""
     dyn = scenario.dynamics() if dynamics is None else dynamics
     part = scenario_partition(scenario, partition)
     cert = certify_true_tiles(scenario, part, dyn)
@@ -166,23 +168,51 @@ def oracle_figures(scenario: Scenario, partition: str = "initial", cells: int = 
     out = {"feasible": path.feasible, "path_time_bound_s": path.path_time_bound_s, "time_bound_s": math.inf,
            "achievable_time_s": math.inf}
     if path.feasible:
-        tol = float(scenario["target_tolerance"])
-        tb = min_time_lower_bound(dyn, scenario.workspace, scenario.input_box, scenario.start, scenario.target,
-                                  tol, float(scenario["lipschitz.L_df"]), float(scenario["lipschitz.L_g"]),
-                                  cells=cells, lp_cells=lp_cells)
-        out["time_bound_s"] = tb.lower_bound_s
-        if math.isfinite(tb.lower_bound_s):
-            out["achievable_time_s"] = achievable_time(dyn, scenario.workspace, scenario.input_box, scenario.start,
-                                                       scenario.target, tol, tb.potential)
+        if achievable:
+            out["time_bound_s"], out["achievable_time_s"] = _time_figures(scenario, dyn, cells, lp_cells)
+        else:
+            out["time_bound_s"] = min_time_lower_bound(
+                dyn, scenario.workspace, scenario.input_box, scenario.start, scenario.target,
+                float(scenario["target_tolerance"]), float(scenario["lipschitz.L_df"]),
+                float(scenario["lipschitz.L_g"]), cells=cells, lp_cells=lp_cells).lower_bound_s
     return out
+
+
+def _time_figures(scenario: Scenario, dyn: ControlAffineDynamics, cells: int, lp_cells: int) -> tuple[float, float]:
+    tol = float(scenario["target_tolerance"])
+    tb = min_time_lower_bound(dyn, scenario.workspace, scenario.input_box, scenario.start, scenario.target, tol,
+                              float(scenario["lipschitz.L_df"]), float(scenario["lipschitz.L_g"]), cells=cells,
+                              lp_cells=lp_cells)
+    reach = achievable_time(dyn, scenario.workspace, scenario.input_box, scenario.start, scenario.target, tol,
+                            tb.potential) if math.isfinite(tb.lower_bound_s) else math.inf
+    return float(tb.lower_bound_s), float(reach)
+
+
+def time_figures(raw: dict, cells: int = DEFAULT_CELLS, lp_cells: int = DEFAULT_LP_CELLS,
+                 dynamics: ControlAffineDynamics | None = None) -> tuple[float, float]:
+    """(lower bound, achievable time) of the oracle for the scenario mapping ``raw`` (s): what
+    :func:`oracle_figures` gives for a feasible path."""
+    scenario = Scenario.from_dict(raw)
+    return _time_figures(scenario, scenario.dynamics() if dynamics is None else dynamics, cells, lp_cells)
+
+
+def _time_figures_job(args: tuple) -> tuple[float, float]:
+    """:func:`time_figures` in a worker process (the dynamics compiled there)."""
+    return time_figures(*args)
 
 
 def generate_family(base_raw: dict, count: int, seed: int, partition: str = "initial",
                     cells: int = DEFAULT_CELLS, max_attempts: int = MAX_ATTEMPTS,
-                    on_scenario=None, lp_cells: int = DEFAULT_LP_CELLS) -> tuple[list[FamilyScenario], dict]:
+                    on_scenario=None, lp_cells: int = DEFAULT_LP_CELLS,
+                    jobs: int = 1) -> tuple[list[FamilyScenario], dict]:
     """``count`` oracle-feasible scenarios for the base scenario's dynamics, from ``seed``; and the counts
     of refused candidates by reason. Slot ``i`` wants direction ``DIRECTIONS[i % 2]``; raises
-    :class:`RuntimeError` if a slot finds none in ``max_attempts`` draws."""
+    :class:`RuntimeError` if a slot finds none in ``max_attempts`` draws.
+
+    Candidates are screened with the tile path and the cheap potentials (a certified tile path implies a
+    trajectory, so the programme's bound of a kept candidate is finite too); the kept ones then get the
+    full time figures (:func:`time_figures`: the programme's potential and the achievable time), in
+    ``jobs`` processes. ``on_scenario`` is called per member once they have them."""
     base = Scenario.from_dict(copy.deepcopy(base_raw))
     ws = base.workspace
     h = float(base["partition.h_min"])
@@ -214,20 +244,26 @@ def generate_family(base_raw: dict, count: int, seed: int, partition: str = "ini
             if not start_learnability(dyn, ws, scenario.start, float(scenario["control.rate_hz"])).learnable:
                 refused["unlearnable_start"] += 1
                 continue
-            fig = oracle_figures(scenario, partition, cells, dyn, lp_cells)
+            fig = oracle_figures(scenario, partition, cells, dyn, lp_cells=0, achievable=False)
             if not fig["feasible"] or not math.isfinite(fig["time_bound_s"]):
                 refused["oracle_infeasible"] += 1
                 continue
-            member = FamilyScenario(f"{i:03d}", direction, raw["start"], raw["target"], box,
-                                    float(fig["time_bound_s"]), float(fig["path_time_bound_s"]), attempt, raw,
-                                    float(fig["achievable_time_s"]))
-            family.append(member)
-            if on_scenario is not None:
-                on_scenario(member)
+            family.append(FamilyScenario(f"{i:03d}", direction, raw["start"], raw["target"], box,
+                                         float(fig["time_bound_s"]), float(fig["path_time_bound_s"]), attempt, raw))
             break
         else:
             raise RuntimeError(f"slot {i} ({direction} the drift): no oracle-feasible scenario in "
                                f"{max_attempts} draws")
+    args = [(m.raw, cells, lp_cells) for m in family]
+    if jobs > 1 and len(family) > 1:
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            figures = list(pool.map(_time_figures_job, args))
+    else:
+        figures = [time_figures(*a, dynamics=dyn) for a in args]
+    family = [replace(m, oracle_time_bound_s=lb, oracle_achievable_s=reach) for m, (lb, reach) in zip(family, figures)]
+    for member in family:
+        if on_scenario is not None:
+            on_scenario(member)
     return family, dict(sorted(refused.items()))
 
 
@@ -485,7 +521,7 @@ def main(argv=None) -> int:
             f"target {member.target} box {member.blind_box} oracle bound {member.oracle_time_bound_s:.2f} s")
 
     family, refused = generate_family(base_raw, args.count, args.seed, args.partition, args.cells,
-                                      on_scenario=on_scenario, lp_cells=args.lp_cells)
+                                      on_scenario=on_scenario, lp_cells=args.lp_cells, jobs=args.jobs)
     gen_wall = time.perf_counter() - wall0
     if args.only is not None:
         unknown = sorted(set(args.only) - {m.scenario_id for m in family})
