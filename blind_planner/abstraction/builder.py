@@ -71,7 +71,7 @@ REFRESH_TOL = 1e-9
 #: (tile sizes are powers-of-two fractions of the coarse size; the slack absorbs their rounding).
 SIZE_RTOL = 1e-9
 #: Exit margin (m/s) of the fit's own test that makes an uncertified facet of an identified tile
-#: EXPLORABLE (:meth:`AbstractionBuilder._explorable_facets`, docs/ARCHITECTURE.md §4.6).
+#: EXPLORABLE (:meth:`AbstractionBuilder._explorable_facets`, docs/ARCHITECTURE.md §4.11).
 EXPLORE_EXIT_MARGIN = 1e-3
 
 #: Blind-facet results of this process by their exact inputs (tile id, box, facet, Theta, input box,

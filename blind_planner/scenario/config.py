@@ -40,7 +40,7 @@ DEFAULTS: dict[str, Any] = {
     "goal_changes": [],
     "target_tolerance": 0.2,
     "partition": {"coarse_size": 4.0, "h_min": 1.0},
-    # uncertified_facets (docs/ARCHITECTURE.md §4.6): explore (ours: a facet of an identified tile that
+    # uncertified_facets (docs/ARCHITECTURE.md §4.11): explore (ours: a facet of an identified tile that
     # the fit reaches but cannot certify is an uncertain transition, priced like an unvisited tile's) |
     # exclude (the paper: an identified tile keeps its certified facets only).
     "exploration": {"C_u": 8.0, "beta_u": 0.4, "p_prior": 0.5, "uncertified_facets": "explore"},
