@@ -95,13 +95,14 @@ def nominal_crossing_time(tiles_lo, tiles_hi, A, B, c, x_ref, vertex_controls, s
     y[np.arange(T * E), ax] = np.where(sg > 0, 0.0, 1.0)
     sz = size[ti]
     width = sz[np.arange(T * E), ax]
+    lo_p = lo[ti]
+    A_p, B_p = np.asarray(A, float)[ti], np.asarray(B, float)[ti]
+    offset = np.asarray(c, float)[ti] - np.einsum("pij,pj->pi", A_p, np.asarray(x_ref, float)[ti])
 
     def rate(yy):
         """(dy/ds, dt/ds) at unit coordinates ``yy``."""
-        x = lo[ti] + yy * sz
         u = np.einsum("pv,pvm->pm", unit_barycentric_weights(yy), Up)
-        xdot = (np.einsum("pij,pj->pi", np.asarray(A, float)[ti], x - np.asarray(x_ref, float)[ti])
-                + np.einsum("pij,pj->pi", np.asarray(B, float)[ti], u) + np.asarray(c, float)[ti])
+        xdot = np.einsum("pij,pj->pi", A_p, lo_p + yy * sz) + np.einsum("pij,pj->pi", B_p, u) + offset
         v = sg * xdot[np.arange(T * E), ax]
         with np.errstate(divide="ignore", invalid="ignore"):
             dtds = np.where(v > 0, width / v, np.inf)

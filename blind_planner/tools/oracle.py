@@ -43,7 +43,7 @@ from scipy.sparse.csgraph import dijkstra
 
 from blind_planner.abstraction.builder import AbstractionBuilder
 from blind_planner.errors import ConfigError, ShapeError
-from blind_planner.geometry.boxes import Box, barycentric_weights, kuhn_permutations, unit_barycentric_weights
+from blind_planner.geometry.boxes import Box, kuhn_permutations, unit_barycentric_weights
 from blind_planner.geometry.partition import Partition
 from blind_planner.models.ode import rk4
 from blind_planner.models.true_dynamics import ControlAffineDynamics, true_affine_linearisation
@@ -469,35 +469,60 @@ def _potential_bound(X, F, G, axes, h, input_box, start, target, tolerance, lip_
     return _band_bound(phi, X, F, G, axes, h, input_box, start, target, tolerance, lip_r, bands)
 
 
+def _strides(counts) -> np.ndarray:
+    """Node-index step per axis of a grid with ``counts`` nodes per axis (``meshgrid(indexing="ij")`` order)."""
+    return np.array([int(np.prod(counts[a + 1:])) for a in range(len(counts))])
+
+
+def _kuhn_simplices(counts) -> list[tuple[tuple[int, ...], np.ndarray]]:
+    """Per Kuhn permutation, the node indices (cells, n+1) of its simplex in every cell of a grid with
+    ``counts`` nodes per axis: vertices ``v_0 .. v_n`` along the permutation's axes."""
+    n = len(counts)
+    strides = _strides(counts)
+    base = np.stack(np.meshgrid(*[np.arange(c - 1) for c in counts], indexing="ij"), -1).reshape(-1, n) @ strides
+    out = []
+    for perm in kuhn_permutations(n):
+        verts = [base]
+        for a in perm:
+            verts.append(verts[-1] + strides[a])
+        out.append((perm, np.stack(verts, axis=1)))
+    return out
+
+
+def _cell_weights(axes, h, x) -> tuple[np.ndarray, np.ndarray]:
+    """The nodes (k, 2^n) of the grid cell holding each point ``x`` (k, n) (the boundary cell for points on
+    or beyond the grid's edge) and their Kuhn barycentric weights (k, 2^n), vertex bit ``a`` set = ``+h``
+    along axis ``a``: ``(weights * phi[nodes]).sum(1)`` interpolates node values ``phi``."""
+    x = np.atleast_2d(np.asarray(x, dtype=float))
+    counts = np.array([a.size for a in axes])
+    lo = np.array([a[0] for a in axes])
+    corner = np.clip(np.floor((x - lo) / h), 0, counts - 2).astype(int)
+    n = x.shape[1]
+    bits = np.array([[(j >> a) & 1 for a in range(n)] for j in range(2**n)])        # (2^n, n)
+    nodes = (corner[:, None, :] + bits[None]) @ _strides(counts)                     # (k, 2^n)
+    return nodes, unit_barycentric_weights((x - (lo + corner * h)) / h)
+
+
+def _near_target(X, h, target, tolerance: float) -> np.ndarray:
+    """(N,) bool: the nodes within ``tolerance`` plus a cell diagonal of the target, which hold every vertex
+    of every simplex meeting the target ball."""
+    return np.linalg.norm(X - target, axis=1) <= tolerance + float(np.linalg.norm(h)) + 1e-12
+
+
 def _band_bound(phi, X, F, G, axes, h, input_box, start, target, tolerance, lip_r, bands):
     """The band bound of :func:`min_time_lower_bound` for any potential ``phi`` (N,) at the grid nodes,
     interpolated on the grid's Kuhn simplices: ``(bound, phi(start), phi_end, blocked level or None)``.
     Rigorous whatever ``phi`` is (a solver's inexact answer included): its ``sigma_S`` are computed here."""
     n = X.shape[1]
-    counts = [a.size for a in axes]
-    index = np.arange(X.shape[0]).reshape(counts)
-    lo_ws = np.array([a[0] for a in axes])
-    corner = np.clip(np.floor((start - lo_ws) / h), 0, np.array(counts) - 2).astype(int)
-    cell = Box(lo_ws + h * corner, lo_ws + h * (corner + 1))
-    bits = np.array([[(j >> a) & 1 for a in range(n)] for j in range(2**n)])
-    corner_nodes = np.array([index[tuple(corner + b)] for b in bits])
-    phi_start = float(barycentric_weights(cell, start) @ phi[corner_nodes])
-    near = np.linalg.norm(X - target, axis=1) <= tolerance + float(np.linalg.norm(h)) + 1e-12
-    phi_end = float(np.min(phi[near]))
+    nodes, weights = _cell_weights(axes, h, start)
+    phi_start = float(weights[0] @ phi[nodes[0]])
+    phi_end = float(np.min(phi[_near_target(X, h, target, tolerance)]))
     if phi_end <= phi_start:
         return 0.0, phi_start, phi_end, None
-    # Kuhn simplices: per cell and permutation, vertices v_0..v_n along the path of the permutation's axes.
-    cells_idx = np.stack(np.meshgrid(*[np.arange(c - 1) for c in counts], indexing="ij"), -1).reshape(-1, n)
-    strides = np.array([int(np.prod(counts[a + 1:])) for a in range(n)])
-    base = cells_idx @ strides
     vmin_all, vmax_all, sigma_all = [], [], []
-    for perm in kuhn_permutations(n):
-        verts = [base]
-        for a in perm:
-            verts.append(verts[-1] + strides[a])
-        V = np.stack(verts, axis=1)                        # (cells, n+1) node indices
+    for perm, V in _kuhn_simplices([a.size for a in axes]):
         pv = phi[V]
-        p = np.zeros((base.size, n))
+        p = np.zeros((V.shape[0], n))
         for k, a in enumerate(perm):
             p[:, a] = (pv[:, k + 1] - pv[:, k]) / h[a]
         sig = np.max(support(F[V], G[V], p[:, None, :], input_box), axis=1) + np.linalg.norm(p, axis=1) * lip_r
@@ -535,24 +560,15 @@ def lp_potential(X, F, G, axes, h, input_box: Box, start, target, tolerance: flo
     is the best one under the condition. None if the solver returns no point. Rows: ``(n + 1) 2^m + 2n`` per simplex.
     """
     N, n = X.shape
-    counts = [a.size for a in axes]
-    index = np.arange(N).reshape(counts)
     m = input_box.n
     corners = np.where(np.array([[(j >> a) & 1 for a in range(m)] for j in range(2**m)], bool),
                        input_box.hi, input_box.lo)                                   # (2^m, m)
     W = F[:, None, :] + np.einsum("pij,cj->pci", G, corners)                        # (N, 2^m, n)
-    cells_idx = np.stack(np.meshgrid(*[np.arange(c - 1) for c in counts], indexing="ij"), -1).reshape(-1, n)
-    strides = np.array([int(np.prod(counts[a + 1:])) for a in range(n)])
-    base = cells_idx @ strides
-    C = base.size
     rows, cols, vals, rhs = [], [], [], []
     n_rows = 0
     n_aux = 0
-    for perm in kuhn_permutations(n):
-        verts = [base]
-        for a in perm:
-            verts.append(verts[-1] + strides[a])
-        V = np.stack(verts, axis=1)                                                  # (C, n+1)
+    for perm, V in _kuhn_simplices([a.size for a in axes]):                         # V (C, n+1)
+        C = V.shape[0]
         D = np.zeros((n, n + 1))                                                     # p = D phi[V]
         for k, a in enumerate(perm):
             D[a, k + 1], D[a, k] = 1.0 / h[a], -1.0 / h[a]
@@ -576,7 +592,7 @@ def lp_potential(X, F, G, axes, h, input_box: Box, start, target, tolerance: flo
                 vals += [coef.ravel(), np.full(C * n, lip_r)]
                 rhs.append(np.ones(C))
     z = N + n_aux
-    near = np.flatnonzero(np.linalg.norm(X - target, axis=1) <= tolerance + float(np.linalg.norm(h)) + 1e-12)
+    near = np.flatnonzero(_near_target(X, h, target, tolerance))
     r = n_rows + np.arange(near.size)
     n_rows += near.size
     rows += [r, r]
@@ -584,13 +600,10 @@ def lp_potential(X, F, G, axes, h, input_box: Box, start, target, tolerance: flo
     vals += [np.ones(near.size), -np.ones(near.size)]
     rhs.append(np.zeros(near.size))
     A = csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n_rows, z + 1))
-    lo_ws = np.array([a[0] for a in axes])
-    corner = np.clip(np.floor((start - lo_ws) / h), 0, np.array(counts) - 2).astype(int)
-    cell = Box(lo_ws + h * corner, lo_ws + h * (corner + 1))
-    bits = np.array([[(j >> a) & 1 for a in range(n)] for j in range(2**n)])
     obj = np.zeros(z + 1)
     obj[z] = -1.0
-    np.add.at(obj, np.array([index[tuple(corner + b)] for b in bits]), barycentric_weights(cell, start))
+    nodes, weights = _cell_weights(axes, h, start)
+    np.add.at(obj, nodes[0], weights[0])
     bounds = [(-LP_PHI_MAX, LP_PHI_MAX)] * N + [(0.0, None)] * n_aux + [(None, None)]
     res = linprog(obj, A_ub=A, b_ub=np.concatenate(rhs), bounds=bounds, method="highs-ipm")
     return None if res.x is None else np.asarray(res.x[:N])
@@ -606,16 +619,8 @@ class GridPotential:
     phi: np.ndarray
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
-        x = np.atleast_2d(np.asarray(x, dtype=float))
-        counts = np.array([a.size for a in self.axes])
-        lo = np.array([a[0] for a in self.axes])
-        corner = np.clip(np.floor((x - lo) / self.h), 0, counts - 2).astype(int)
-        n = x.shape[1]
-        strides = np.array([int(np.prod(counts[a + 1:])) for a in range(n)])
-        bits = np.array([[(j >> a) & 1 for a in range(n)] for j in range(2**n)])     # (2^n, n)
-        nodes = (corner[:, None, :] + bits[None]) @ strides                         # (k, 2^n)
-        w = unit_barycentric_weights((x - (lo + corner * self.h)) / self.h)
-        return np.sum(w * self.phi[nodes], axis=1)
+        nodes, weights = _cell_weights(self.axes, self.h, x)
+        return np.sum(weights * self.phi[nodes], axis=1)
 
 
 #: Control period (s) and input grid (points per input axis) of :func:`achievable_time`'s trajectories.
@@ -740,6 +745,22 @@ def _finite(v: float) -> float | None:
     return float(v) if math.isfinite(v) else None
 
 
+def time_bracket(scenario: Scenario, dynamics: ControlAffineDynamics, cells: int = DEFAULT_CELLS,
+                 bands: int = DEFAULT_BANDS, lp_cells: int = DEFAULT_LP_CELLS,
+                 achievable: bool = True) -> tuple[TimeBound, float]:
+    """Answer (b) for ``scenario`` under its true ``dynamics``: the lower bound and, with ``achievable`` and a
+    finite bound, the achievable time (s; inf otherwise), between which the minimum time lies."""
+    tol = float(scenario["target_tolerance"])
+    tb = min_time_lower_bound(dynamics, scenario.workspace, scenario.input_box, scenario.start, scenario.target,
+                              tol, float(scenario["lipschitz.L_df"]), float(scenario["lipschitz.L_g"]),
+                              cells=cells, bands=bands, lp_cells=lp_cells)
+    reach = math.inf
+    if achievable and math.isfinite(tb.lower_bound_s):
+        reach = achievable_time(dynamics, scenario.workspace, scenario.input_box, scenario.start, scenario.target,
+                                tol, tb.potential)
+    return tb, reach
+
+
 def oracle(scenario: Scenario, partition: str = "initial", cells: int = DEFAULT_CELLS,
            bands: int = DEFAULT_BANDS, lp_cells: int = DEFAULT_LP_CELLS) -> dict:
     """Both answers for ``scenario`` as a JSON-ready dict (see the module docstring)."""
@@ -747,12 +768,7 @@ def oracle(scenario: Scenario, partition: str = "initial", cells: int = DEFAULT_
     part = scenario_partition(scenario, partition)
     cert = certify_true_tiles(scenario, part, dyn)
     path = tile_path(cert, part.locate(scenario.start), part.locate(scenario.target))
-    tb = min_time_lower_bound(dyn, scenario.workspace, scenario.input_box, scenario.start, scenario.target,
-                              float(scenario["target_tolerance"]), float(scenario["lipschitz.L_df"]),
-                              float(scenario["lipschitz.L_g"]), cells=cells, bands=bands, lp_cells=lp_cells)
-    reach = achievable_time(dyn, scenario.workspace, scenario.input_box, scenario.start, scenario.target,
-                            float(scenario["target_tolerance"]), tb.potential) if math.isfinite(tb.lower_bound_s) \
-        else math.inf
+    tb, reach = time_bracket(scenario, dyn, cells, bands, lp_cells)
     return {
         "scenario": scenario["name"], "partition": partition, "tiles": len(cert.ids),
         "certified_facets": int(cert.feasible.sum()),

@@ -56,12 +56,11 @@ from blind_planner.tools.oracle import (
     DEFAULT_CELLS,
     DEFAULT_LP_CELLS,
     PARTITIONS,
-    achievable_time,
     certify_true_tiles,
-    min_time_lower_bound,
     scenario_partition,
     start_learnability,
     tile_path,
+    time_bracket,
 )
 
 #: Closest a start may be to a wall (m): starts "anywhere, including near the walls".
@@ -155,45 +154,29 @@ def _rounded(v) -> list:
 
 
 def oracle_figures(scenario: Scenario, partition: str = "initial", cells: int = DEFAULT_CELLS,
-                   dynamics: ControlAffineDynamics | None = None, lp_cells: int = DEFAULT_LP_CELLS,
-                   achievable: bool = True) -> dict:
-    """The oracle's tile-path answer and, only for a feasible path, its minimum-time lower bound and (with
-    ``achievable``) an achievable time (``achievable_time_s``; inf without a path or without
-    ``achievable``). ``dynamics``: the scenario's true dynamics, if already compiled (built from the
-    scenario otherwise)."""
+                   dynamics: ControlAffineDynamics | None = None) -> dict:
+    """The screening answer of the oracle: its tile path and, only for a feasible path, its minimum-time
+    lower bound from the cheap potentials (no programme: :func:`time_figures` adds it and the achievable
+    time for the kept scenarios). ``dynamics``: the scenario's true dynamics, if already compiled (built
+    from the scenario otherwise)."""
     dyn = scenario.dynamics() if dynamics is None else dynamics
     part = scenario_partition(scenario, partition)
     cert = certify_true_tiles(scenario, part, dyn)
     path = tile_path(cert, part.locate(scenario.start), part.locate(scenario.target))
-    out = {"feasible": path.feasible, "path_time_bound_s": path.path_time_bound_s, "time_bound_s": math.inf,
-           "achievable_time_s": math.inf}
+    out = {"feasible": path.feasible, "path_time_bound_s": path.path_time_bound_s, "time_bound_s": math.inf}
     if path.feasible:
-        if achievable:
-            out["time_bound_s"], out["achievable_time_s"] = _time_figures(scenario, dyn, cells, lp_cells)
-        else:
-            out["time_bound_s"] = min_time_lower_bound(
-                dyn, scenario.workspace, scenario.input_box, scenario.start, scenario.target,
-                float(scenario["target_tolerance"]), float(scenario["lipschitz.L_df"]),
-                float(scenario["lipschitz.L_g"]), cells=cells, lp_cells=lp_cells).lower_bound_s
+        out["time_bound_s"] = time_bracket(scenario, dyn, cells, lp_cells=0, achievable=False)[0].lower_bound_s
     return out
-
-
-def _time_figures(scenario: Scenario, dyn: ControlAffineDynamics, cells: int, lp_cells: int) -> tuple[float, float]:
-    tol = float(scenario["target_tolerance"])
-    tb = min_time_lower_bound(dyn, scenario.workspace, scenario.input_box, scenario.start, scenario.target, tol,
-                              float(scenario["lipschitz.L_df"]), float(scenario["lipschitz.L_g"]), cells=cells,
-                              lp_cells=lp_cells)
-    reach = achievable_time(dyn, scenario.workspace, scenario.input_box, scenario.start, scenario.target, tol,
-                            tb.potential) if math.isfinite(tb.lower_bound_s) else math.inf
-    return float(tb.lower_bound_s), float(reach)
 
 
 def time_figures(raw: dict, cells: int = DEFAULT_CELLS, lp_cells: int = DEFAULT_LP_CELLS,
                  dynamics: ControlAffineDynamics | None = None) -> tuple[float, float]:
-    """(lower bound, achievable time) of the oracle for the scenario mapping ``raw`` (s): what
-    :func:`oracle_figures` gives for a feasible path."""
+    """(lower bound, achievable time) of the oracle for the scenario mapping ``raw`` (s), the programme's
+    potential (``lp_cells``) included: :func:`blind_planner.tools.oracle.time_bracket`."""
     scenario = Scenario.from_dict(raw)
-    return _time_figures(scenario, scenario.dynamics() if dynamics is None else dynamics, cells, lp_cells)
+    tb, reach = time_bracket(scenario, scenario.dynamics() if dynamics is None else dynamics, cells,
+                             lp_cells=lp_cells)
+    return float(tb.lower_bound_s), float(reach)
 
 
 def _time_figures_job(args: tuple) -> tuple[float, float]:
@@ -244,7 +227,7 @@ def generate_family(base_raw: dict, count: int, seed: int, partition: str = "ini
             if not start_learnability(dyn, ws, scenario.start, float(scenario["control.rate_hz"])).learnable:
                 refused["unlearnable_start"] += 1
                 continue
-            fig = oracle_figures(scenario, partition, cells, dyn, lp_cells=0, achievable=False)
+            fig = oracle_figures(scenario, partition, cells, dyn)
             if not fig["feasible"] or not math.isfinite(fig["time_bound_s"]):
                 refused["oracle_infeasible"] += 1
                 continue
