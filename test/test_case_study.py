@@ -2,9 +2,10 @@
 
 Runs `blind-planner compare --in-process` (the nodes' per-step logic without ROS; test_end_to_end
 shows it reproduces the ROS run bit for bit) and asserts the paper's qualitative result:
-lambda = 1 crosses the blind region, lambda = 300 goes around it and takes longer. With the pooled
-blind outcomes (``risk.entry_outcomes: pooled``): the conditioned default crosses at both lambdas
-(docs/ARCHITECTURE.md §7.3).
+lambda = 1 crosses the blind region, lambda = 300 goes around it and takes longer. With the paper's
+pooled blind outcomes (``risk.entry_outcomes: pooled``) and its rule that every visited tile is
+identified (``control.unidentified_tiles: identify``): the conditioned default crosses at both lambdas,
+and so does lambda = 300 with pooled outcomes alone (docs/ARCHITECTURE.md §7.3).
 """
 
 import json
@@ -20,7 +21,7 @@ pytestmark = pytest.mark.slow
 def comparison(tmp_path_factory):
     out = tmp_path_factory.mktemp("case_study")
     code = main(["compare", "--scenario", "config/case_study.yaml", "--lambdas", "1", "300", "--out", str(out),
-                 "--in-process", "--set", "risk.entry_outcomes=pooled"])
+                 "--in-process", "--set", "risk.entry_outcomes=pooled", "--set", "control.unidentified_tiles=identify"])
     entries = json.loads((out / "compare.json").read_text())
     return code, {e["lambda"]: e for e in entries}
 

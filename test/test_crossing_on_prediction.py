@@ -3,6 +3,8 @@ docs/ARCHITECTURE.md §4.9 "Crossing on a prediction")."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -15,10 +17,11 @@ from blind_planner.scenario.config import Scenario
 from blind_planner.tools.reachability_map import true_closed_loop_check_batch
 
 
-def _world(mode: str = "cross_certified"):
+def _world(mode: str = "cross_certified", *overrides: str):
     """The case study with only the start tile and its neighbours given their true linearisations: the
     other observed tiles are predicted from them (paper §III-A)."""
-    s = Scenario.load("config/case_study.yaml", ["risk.n_samples=200", f"control.unidentified_tiles={mode}"])
+    s = Scenario.load("config/case_study.yaml",
+                      ["risk.n_samples=200", f"control.unidentified_tiles={mode}", *overrides])
     b = AbstractionBuilder(s)
     dyn = s.dynamics()
     start = b.partition.locate(s.start)
@@ -160,6 +163,7 @@ def test_no_crossing_on_a_prediction_from_a_noisy_reference():
 
 def test_closed_loop_crosses_tiles_on_their_prediction():
     from blind_planner.run.in_process import run_closed_loop
+    from blind_planner.tools.crossing_soundness import check_crossings, predicted_crossings
 
     s = Scenario.load("config/case_study.yaml", ["risk.n_samples=500", "control.unidentified_tiles=cross_certified"])
     seen = {}
@@ -171,25 +175,61 @@ def test_closed_loop_crosses_tiles_on_their_prediction():
     crossed = run_closed_loop(s, observer=observer)
     assert crossed.metrics["success"]
     # soundness with the models the run FITTED (not true linearisations): every predicted certificate with
-    # controls in any abstraction the run built holds under the true dynamics
-    certs = {}
-    for a in seen.values():
-        for info in a.tiles.values():
-            if not info.blind and info.model is None:
-                for act in info.observed_actions:
-                    if act.label == CERTIFIED and act.vertex_controls is not None:
-                        key = (tuple(info.box.lo), act.facet, np.asarray(act.vertex_controls).tobytes())
-                        certs[key] = (info.box, act)
-    assert len(certs) >= 20
-    boxes, acts = zip(*certs.values())
-    check = true_closed_loop_check_batch(np.array([b.lo for b in boxes]), np.array([b.hi for b in boxes]),
-                                         np.array([a.vertex_controls for a in acts]), np.array([a.facet for a in acts]),
-                                         s.dynamics(), grid=11, facet_grid=21)
-    assert np.all(check.ok)
+    # controls in any abstraction the run built holds under the true dynamics (with 4 samples per fit, 2 of
+    # them did not before the crossing Theta was widened by the cross-tile error, docs/ARCHITECTURE.md §4.9)
+    crossings = predicted_crossings(seen.values())
+    assert len(crossings) >= 20
+    assert np.all(check_crossings(crossings, s).ok)
     assert crossed.metrics["tiles_crossed_on_prediction"] >= 1
     assert crossed.metrics["tiles_crossed_on_prediction"] == sum(e["event"] == "predicted_reach"
                                                                  for e in crossed.events)
-    paper = run_closed_loop(Scenario.load("config/case_study.yaml", ["risk.n_samples=500"]))
+    paper = run_closed_loop(Scenario.load("config/case_study.yaml",
+                                          ["risk.n_samples=500", "control.unidentified_tiles=identify"]))
     assert paper.metrics["success"] and paper.metrics["tiles_crossed_on_prediction"] == 0
     # the crossed tile was not identified on the way: fewer identifications than with the paper's rule
     assert crossed.metrics["identified_tiles"] < paper.metrics["identified_tiles"]
+
+
+def test_crossing_controls_must_hold_for_theta_widened_by_the_cross_tile_error(monkeypatch):
+    """The identified references' cross-tile error widens the predicted Theta a tile is crossed on: the
+    labels stay the paper's prediction, the controls are the widened Theta's (none where it fails), and
+    ``risk.theta_inflation: none`` keeps the paper's radii for crossing too."""
+    import blind_planner.abstraction.builder as builder_module
+    from blind_planner.models.prediction_error import PredictionError
+
+    _, plain, identified = _world()
+    monkeypatch.setattr(builder_module, "cross_tile_prediction_error",
+                        lambda *args, **kwargs: PredictionError(0.0, 0.5, 2))
+    _, huge, _ = _world()
+    found = _predicted_certified(plain, identified)
+    assert found and all(act.vertex_controls is not None for _, act in found)
+    assert _predicted_certified(huge, identified) and all(
+        act.vertex_controls is None for _, act in _predicted_certified(huge, identified))
+    assert {(t, a.facet) for t, a in _predicted_certified(huge, identified)} == {(t, a.facet) for t, a in found}
+    monkeypatch.setattr(builder_module, "cross_tile_prediction_error",
+                        lambda *args, **kwargs: PredictionError(0.0, 0.02, 2))
+    _, small, _ = _world()
+    kept = [(t, a) for t, a in _predicted_certified(small, identified) if a.vertex_controls is not None]
+    assert 0 < len(kept) <= len(found)
+
+
+def test_paper_radii_for_crossing_without_theta_inflation(monkeypatch):
+    import blind_planner.abstraction.builder as builder_module
+    from blind_planner.models.prediction_error import PredictionError
+
+    monkeypatch.setattr(builder_module, "cross_tile_prediction_error",
+                        lambda *args, **kwargs: PredictionError(0.0, 0.5, 2))
+    _, a, identified = _world("cross_certified", "risk.theta_inflation=none")
+    found = _predicted_certified(a, identified)
+    assert found and all(act.vertex_controls is not None for _, act in found)
+
+
+def test_the_soundness_tool_reports_every_predicted_crossing(tmp_path):
+    from blind_planner.tools.crossing_soundness import main
+
+    out = tmp_path / "rows.json"
+    code = main(["--scenario", "config/ci_small.yaml", "--lambdas", "1", "--json", str(out)])
+    (row,) = json.loads(out.read_text())
+    assert row["scenario"] == "config/ci_small.yaml" and row["lambda"] == 1.0 and row["result"] == "succeeded"
+    assert row["certificates"] > 0 and row["hold"] == row["certificates"] and row["failed"] == []
+    assert code == 0

@@ -7,6 +7,7 @@ loop with random gate drops.
 
 import numpy as np
 import yaml
+from dropout_events import ENDINGS, dropout_endings
 
 from blind_planner.abstraction.builder import AbstractionBuilder
 from blind_planner.cores.controller import ControllerCore, Mode
@@ -227,9 +228,16 @@ def test_closed_loop_with_random_drops_succeeds_with_dropouts():
     res = run_closed_loop(s)
     assert res.result is RunResult.SUCCEEDED, res.failure_reason
     names = _names(res.events)
-    assert names.count("dropout") >= 1
-    assert names.count("dropout") == names.count("dropout_recovered")   # every gap here was short
+    endings = dropout_endings(names)
+    assert endings.count("dropout_recovered") >= 1
+    # every gap here was short: bridged, or it ran into the blind region and the blind logic took over
+    assert set(endings) <= set(ENDINGS) and names.count("dropout_recovered") == endings.count("dropout_recovered")
     assert res.metrics["dropouts"] == names.count("dropout")              # the run record counts them too
     box = s.blind_regions[0]
+    starts = [e["t"] for e in res.events if e["event"] == "dropout"]
+    for t, end in zip(starts, endings):
+        if end == "sight_lost":                                            # the gap ended inside the box
+            k = int(round(t / s.dt))
+            assert any(box.contains(r.x) for r in res.rows[k:k + 4])
     # Outside the blind box a missing pose never started the blind logic.
     assert all(r.mode not in ("BLIND_OPEN_LOOP", "RECOVER") for r in res.rows if not box.contains(r.x))

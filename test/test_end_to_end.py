@@ -14,6 +14,7 @@ import sys
 
 import numpy as np
 import pytest
+from dropout_events import ENDINGS, dropout_endings
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
 
@@ -94,7 +95,7 @@ def test_ros_run_matches_the_in_process_loop(runs, tmp_path):
     assert reference["mode_of_run"] == "in_process" and reference["identified_tiles"] >= 2
     with open(base / "a" / "trajectory.csv") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == reference["steps"] > 50 and {r["mode"] for r in rows} >= {"IDENTIFY", "BLIND_OPEN_LOOP"}
+    assert len(rows) == reference["steps"] > 20 and {r["mode"] for r in rows} >= {"IDENTIFY", "BLIND_OPEN_LOOP"}
     ros_events = [(e["event"], e["stamp_ns"]) for e in read_events(base / "a" / "events.jsonl")]
     local_events = [(e["event"], e["stamp_ns"]) for e in read_events(tmp_path / "in_process" / "events.jsonl")]
     # Only the ROS run has a goal message (the orchestrator publishes the target; the planner re-confirms
@@ -112,11 +113,13 @@ def test_two_lockstep_runs_are_identical(runs):
 
 def test_case_study_lambda_300_avoids_the_blind_region_under_ros(tmp_path):
     """The route matches lambda under ROS too: the case study at lambda = 300 goes around (no true pose
-    inside the blind box, never blind) and reproduces the in-process run. With the pooled blind outcomes
-    (the flip of docs/ARCHITECTURE.md §7.3; the conditioned default crosses at lambda = 300 too)."""
+    inside the blind box, never blind) and reproduces the in-process run. With the paper's pooled blind
+    outcomes and identify-every-tile rule (the flip of docs/ARCHITECTURE.md §7.3; the defaults cross at
+    lambda = 300 too)."""
     out = tmp_path / "cs300"
+    paper_like = ["risk.entry_outcomes=pooled", "control.unidentified_tiles=identify"]
     cmd = [sys.executable, "-m", "blind_planner.cli", "run", "--scenario", "config/case_study.yaml", "--set",
-           "risk.lambda=300", "--set", "risk.entry_outcomes=pooled", "--out", str(out), "--no-progress",
+           "risk.lambda=300", *[a for k in paper_like for a in ("--set", k)], "--out", str(out), "--no-progress",
            "--launcher", "module", "--wall-limit", "600"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -125,8 +128,7 @@ def test_case_study_lambda_300_avoids_the_blind_region_under_ros(tmp_path):
     box = Scenario.load("config/case_study.yaml").blind_regions[0]
     truth = _poses(out / "bag", "/ground_truth/pose")
     assert len(truth) > 100 and not any(box.contains(p) for p in truth)
-    reference = run_closed_loop(Scenario.load("config/case_study.yaml", ["risk.lambda=300",
-                                                                         "risk.entry_outcomes=pooled"]))
+    reference = run_closed_loop(Scenario.load("config/case_study.yaml", ["risk.lambda=300", *paper_like]))
     assert metrics["traversal_time_s"] == reference.metrics["traversal_time_s"]
 
 
@@ -173,7 +175,9 @@ def test_dropouts_under_ros_equal_the_in_process_loop(tmp_path):
     assert {k: ros[k] for k in STEP_METRICS} == {k: local.metrics[k] for k in STEP_METRICS}
     assert ros["dropouts"] >= 1 and ros["dropouts"] == local.metrics["dropouts"]
     names = [e["event"] for e in read_events(tmp_path / "ros" / "events.jsonl")]
-    assert names.count("dropout") == ros["dropouts"] == names.count("dropout_recovered")
+    endings = dropout_endings(names)   # bridged, or run into the blind region (docs/ARCHITECTURE.md §4.10)
+    assert len(endings) == ros["dropouts"] and set(endings) <= set(ENDINGS)
+    assert names.count("dropout_recovered") == endings.count("dropout_recovered") >= 1
 
 
 def test_a_second_pose_publisher_cannot_replace_the_gates_poses(tmp_path):

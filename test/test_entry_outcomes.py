@@ -165,8 +165,10 @@ def test_pooled_is_the_abstraction_and_policy_before_issue_14(conditioned, poole
 
 
 def test_pooled_closed_loop_keeps_the_figures_before_issue_14():
-    """ci_small with pooled outcomes: the run measured before this change (2.60 s, 2 blind tiles)."""
-    r = run_closed_loop(Scenario.load("config/ci_small.yaml", ["risk.entry_outcomes=pooled"]))
+    """ci_small with pooled outcomes: the run measured before this change (2.60 s, 2 blind tiles; with the
+    identification defaults of then, 6 samples per fit and every visited tile identified)."""
+    then = ["identification.min_samples=6", "control.unidentified_tiles=identify"]
+    r = run_closed_loop(Scenario.load("config/ci_small.yaml", ["risk.entry_outcomes=pooled", *then]))
     assert r.result.value == "succeeded"
     assert r.metrics["traversal_time_s"] == pytest.approx(2.60, abs=1e-9) and r.metrics["blind_tiles_entered"] == 2
 

@@ -17,6 +17,7 @@ from blind_planner.models.identification import (
     DEFAULT_REFERENCE_INPUT_DEVIATION,
     IdentificationError,
     OnlineIdentifier,
+    identify_affine,
     identify_affine_positions,
     pose_segments,
 )
@@ -300,3 +301,28 @@ def test_ci_small_closed_loop_succeeds_with_noise(noise, seed):
     assert "noise_detected" in names
     noisy = [e for e in res.events if e["event"] == "tile_identified" and "noise_std" in e]
     assert noisy and all(abs(e["noise_std"] - noise) <= 0.3 * noise for e in noisy)
+
+
+# ------------------------------------------------------------------------------------ the bootstrap
+def test_a_prior_less_fit_keeps_a_residual_degree_of_freedom():
+    """With ``identification.min_samples`` 4 a tile's fit leans on its prior; the prior-less bootstrap's A is
+    nearly free (n + m + 1 parameters per row), so it needs n + m + 2 samples for its residual to show noise
+    (docs/ARCHITECTURE.md §4.3)."""
+    tile = Box(np.array([0.0, 0.0]), np.array([1.0, 1.0]))
+    inputs = Box(np.array([-5.0, -5.0]), np.array([5.0, 5.0]))
+    prior = AffineModel(np.zeros((2, 2)), np.eye(2), np.zeros(2), tile.center)
+    assert OnlineIdentifier(tile, inputs, 0.05, min_samples=4).min_samples == 6
+    assert OnlineIdentifier(tile, inputs, 0.05, prior=prior, min_samples=4).min_samples == 4
+    rng = np.random.default_rng(0)
+    A, B, c = np.array([[0.02, 0.0], [0.0, -0.03]]), np.array([[1.0, 0.1], [0.0, 0.9]]), np.array([-2.0, -4.0])
+
+    def noise_free_passes(count: int) -> float:
+        """How often a fit of ``count`` noisy samples (0.1 m/s of velocity noise) passes as noise-free."""
+        passes = 0
+        for _ in range(500):
+            X, U = rng.uniform(-0.3, 0.3, (count, 2)), rng.uniform(-1.0, 1.0, (count, 2))
+            Xdot = X @ A.T + U @ B.T + c + rng.normal(0.0, 0.1, (count, 2))
+            passes += identify_affine(X, U, Xdot, np.zeros(2), None, min_samples=count, max_residual=0.05).ok
+        return passes / 500
+
+    assert noise_free_passes(4) > 0.9 and noise_free_passes(6) < 0.5   # 4 samples cannot show the noise

@@ -21,7 +21,7 @@ from blind_planner.tools.scenario_search import decision_values
 
 FLIP = "config/lambda_flip.yaml"
 #: Sim time (s) of the last step on which the lambda = 1 and lambda = 300 runs are identical.
-DECISION_T = 2.3
+DECISION_T = 2.85
 SEEDS = range(10) if os.environ.get("BLIND_PLANNER_LONG") == "1" else range(2)
 
 

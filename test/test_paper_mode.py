@@ -8,7 +8,8 @@ from blind_planner.run.in_process import run_closed_loop
 from blind_planner.scenario.config import Scenario
 
 PAPER = ["risk.estimator=paper", "risk.cost_model=paper", "risk.schedule=paper", "risk.theta_inflation=none",
-         "risk.theta_sampling=uniform", "exploration.uncertified_facets=exclude"]
+         "risk.theta_sampling=uniform", "exploration.uncertified_facets=exclude",
+         "control.unidentified_tiles=identify"]
 
 
 @pytest.mark.parametrize("path", ["config/ci_small.yaml", "config/case_study.yaml"])

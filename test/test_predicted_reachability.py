@@ -287,3 +287,38 @@ def test_single_model_helpers_shapes():
     assert batch.T == 2 and batch.take([1]).T == 1
     with pytest.raises(ShapeError):
         ModelBatch(np.zeros((2, 2, 2)), np.zeros((2, 2, 2)), np.zeros((3, 2)), np.zeros((3, 2)))
+
+
+def test_prediction_error_widens_the_radii_by_hand():
+    # one reference at the origin, one tile centred at (3, 4): d = 5
+    refs = ModelBatch(np.zeros((1, 2, 2)), np.eye(2)[None], np.zeros((1, 2)), np.zeros((1, 2)))
+    lo, hi = np.array([[2.5, 3.5]]), np.array([[3.5, 4.5]])
+    _, plain = predicted_model_sets(lo, hi, refs, L_DF, L_G)
+    _, wide = predicted_model_sets(lo, hi, refs, L_DF, L_G, prediction_error=(0.01, 0.02))
+    np.testing.assert_allclose(plain[0], [L_DF * 5, L_G * 5, 0.5 * L_DF * 25])
+    np.testing.assert_allclose(wide[0] - plain[0], [0.02, 0.0, 0.01 + 0.02 * 5])
+
+
+def test_widened_prediction_holds_for_the_truth_when_the_references_miss_it(case_study):
+    """References whose drift misses the truth by 0.3 m/s (an identified, not exact, model): the paper's
+    radii certify facets whose controls fail for the true linearisation; with that miss as ``e_0`` every
+    certified facet holds for the truth, and the widened certificates are a subset of the plain ones."""
+    lo, hi, truth = case_study
+    rng = np.random.default_rng(0)
+    ident = rng.choice(len(lo), 20, replace=False)
+    miss = np.array([0.3, 0.3]) / np.sqrt(2)
+    refs = truth.take(ident)
+    refs = ModelBatch(refs.A, refs.B, refs.c + miss, refs.x_ref)
+
+    def failures(res):
+        t, e = np.nonzero(res.labels == CERTIFIED)
+        vel = _vertex_velocities(lo[t], hi[t], truth.A[t, None], truth.B[t, None], truth.c[t, None],
+                                 truth.x_ref[t], np.nan_to_num(res.vertex_controls[t]))
+        return int(np.sum(~_conditions_hold(lo[t], hi[t], vel, 0.0, 0.0)[:, 0][np.arange(len(t)), e]))
+
+    plain = predicted_reachability(lo, hi, refs, CASE_INPUT, L_DF, L_G, reference="intersection")
+    wide = predicted_reachability(lo, hi, refs, CASE_INPUT, L_DF, L_G, reference="intersection",
+                                  prediction_error=(0.3, 0.0))
+    assert failures(plain) > 0
+    assert failures(wide) == 0 and np.sum(wide.labels == CERTIFIED) > 0
+    assert not np.any((wide.labels == CERTIFIED) & (plain.labels != CERTIFIED))

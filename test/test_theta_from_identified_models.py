@@ -137,9 +137,11 @@ def test_the_builder_uses_the_inflated_theta_and_none_keeps_the_paper_radii():
             assert theta.eps_c >= plain.eps_c + 0.5 * b.L_df * r * r
 
 
-def test_lambda_300_spends_less_time_blind_and_is_slower_on_the_case_study(case_study):
+def test_lambda_300_spends_less_time_blind_and_leaks_no_more_on_the_case_study(case_study):
+    """Whether the cautious run is also the slower one depends on whether lambda 1's leak happens (with
+    today's defaults it does, and lambda 300 arrives first; docs/ARCHITECTURE.md §7.3)."""
     low, high = case_study[1][1].metrics, case_study[300][1].metrics
     assert low["result"] == high["result"] == "succeeded"
     assert low["blind_tiles_entered"] >= 1
     assert high["blind_time_s"] < low["blind_time_s"]
-    assert high["traversal_time_s"] > low["traversal_time_s"]
+    assert high["unintended_transitions"] <= low["unintended_transitions"]

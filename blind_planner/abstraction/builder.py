@@ -375,6 +375,9 @@ class AbstractionBuilder:
                        if any(label == EXCLUDED and p.neighbors(t, k) for k, label in enumerate(labels[t]))]
         explorable = self._explorable_facets(uncertified, labels, controls) if self.explore_uncertified else 0
         stats.identified_tiles = len(ident)
+        if solve_blind:   # the identified models' cross-tile error: blind tiles' Theta and predicted crossings
+            self._prediction_error = cross_tile_prediction_error(self.models, self.L_df, self.L_g, self.input_box) \
+                if self.inflate_theta else PredictionError()
         if pred:
             lab, times, pred_controls = self._predicted_labels(pred)
             labels.update(lab)
@@ -420,8 +423,6 @@ class AbstractionBuilder:
             infos[t].facet_labels = labels[t]
         stats.details["explorable_facets"] = explorable
         if solve_blind:
-            self._prediction_error = cross_tile_prediction_error(self.models, self.L_df, self.L_g, self.input_box) \
-                if self.inflate_theta else PredictionError()
             stats.details["prediction_error"] = self._prediction_error.to_dict()
             for t in blind:
                 self._blind_tile(infos[t], stats)
@@ -527,7 +528,9 @@ class AbstractionBuilder:
         from a reference with an identification error bound) hold for every model of the certifying Theta
         (eq. reachableCondition): the reach law a tile can be crossed with before it is identified, kept
         only with ``control.unidentified_tiles: cross_certified`` (docs/ARCHITECTURE.md §4.9; none otherwise,
-        so the controller never plays them)."""
+        so the controller never plays them). With ``risk.theta_inflation: identified`` they must hold for
+        the Theta widened by the identified models' cross-tile error (the newest full build's), as a blind
+        tile's does: a facet certified only for the paper's radii is planned with but not crossed."""
         p = self.partition
         labels: dict[int, list[str]] = {}
         times: dict[int, np.ndarray] = {}
@@ -557,7 +560,30 @@ class AbstractionBuilder:
                 # the predicted Theta (docs/ARCHITECTURE.md §4.9 "Crossing on a prediction")
                 exact = np.array([r >= 0 and ref_ids[r] not in self.errors for r in res.reference[i]])
                 controls[t] = np.where((certified & exact)[:, None, None], res.vertex_controls[i], np.nan)
+        if self.cross_certified and controls:
+            self._widen_crossing_controls(tiles, lo, hi, refs, ref_ids, rem, controls)
         return labels, times, controls
+
+    def _widen_crossing_controls(self, tiles, lo, hi, refs, ref_ids, rem, controls) -> None:
+        """Replace the crossing controls of ``_predicted_labels`` by those certified for the predicted Theta
+        widened by the cross-tile error (docs/ARCHITECTURE.md §4.9); NaN where the widened Theta is not
+        certified, or only from a noisy reference. No change while the error is zero."""
+        err = self._prediction_error
+        if err.e_0 <= 0.0 and err.e_A <= 0.0:
+            return
+        rows = [i for i, t in enumerate(tiles) if np.isfinite(controls[t]).all(axis=(1, 2)).any()]
+        if not rows:
+            return
+        wide = predicted_reachability.predicted_reachability(
+            lo[rows], hi[rows], refs, self.input_box, self.L_df, self.L_g, reference=self.bounds_reference,
+            exit_margin=self.exit_margin, side_margin=self.side_margin, remainder=rem[rows],
+            prediction_error=(err.e_0, err.e_A))
+        for j, i in enumerate(rows):
+            t = tiles[i]
+            kept = np.isfinite(controls[t]).all(axis=(1, 2))
+            ok = kept & (wide.labels[j] == predicted_reachability.CERTIFIED) & np.array(
+                [r >= 0 and ref_ids[r] not in self.errors for r in wide.reference[j]])
+            controls[t] = np.where(ok[:, None, None], wide.vertex_controls[j], np.nan)
 
     def _blind_tile(self, info: TileInfo, stats: BuildStats) -> None:
         """Nominal model, inputs, outcomes and time bound for every facet of a blind tile (paper §IV-A)."""

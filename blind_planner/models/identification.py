@@ -753,6 +753,11 @@ class OnlineIdentifier:
         self.prior = prior.recentered(self.x_ref) if prior is not None else None
         self.prior_weight_A = prior_weight_A
         self.min_samples = 2 * (self.m + 1) if min_samples is None else int(min_samples)
+        if self.prior is None:
+            # prior-less (the bootstrap): A is nearly free, so n + m + 1 parameters per row, and the residual
+            # test that tells noise from a good fit needs a degree of freedom beyond them
+            # (identify_affine's own rule; docs/ARCHITECTURE.md §4.3)
+            self.min_samples = max(self.min_samples, self.n + self.m + 2)
         self.max_condition = max_condition
         self.max_residual = max_residual
         self.probe_amplitude = probe_amplitude

@@ -110,14 +110,19 @@ def facet_areas(tiles_lo, tiles_hi) -> np.ndarray:
 
 
 def predicted_model_sets(tiles_lo, tiles_hi, references: ModelBatch, L_df: float, L_g: float,
-                         pairs=None, eps_mode: str = "centered") -> tuple[ModelBatch, np.ndarray]:
+                         pairs=None, eps_mode: str = "centered",
+                         prediction_error: tuple[float, float] = (0.0, 0.0)) -> tuple[ModelBatch, np.ndarray]:
     """Vectorised :func:`models.predicted_model_set` for (tile, reference) pairs.
 
     ``pairs`` (P, 2) int ``[tile, reference]`` (default: every tile with every reference, tile-major).
     The centre model is the reference recentred at the tile centre ``x_to``
     (``c~ = c + A (x_to - x_ref)``); radii (paper eq. dynamicsBounds): ``eps_A = L_df d``,
     ``eps_B = L_g d``, ``eps_c = 1/2 L_df d^2`` (``eps_mode="centered"``, docs/ARCHITECTURE.md §9.2) or
-    ``+ L_df d ||x_to||`` (``"paper"``), ``d = ||x_to - x_ref||``. Returns ``(centres, eps (P, 3))``.
+    ``+ L_df d ||x_to||`` (``"paper"``), ``d = ||x_to - x_ref||``. ``prediction_error`` ``(e_0, e_A)``
+    (m/s, 1/s): the identified references' cross-tile error beyond those radii
+    (:class:`models.prediction_error.PredictionError`), added as for a blind tile's Theta (``e_A`` on
+    ``eps_A``, ``e_0 + e_A d`` on ``eps_c``; docs/ARCHITECTURE.md §4.7, §4.9); zero is the paper's.
+    Returns ``(centres, eps (P, 3))``.
     """
     lo = np.asarray(tiles_lo, dtype=float)
     hi = np.asarray(tiles_hi, dtype=float)
@@ -131,7 +136,8 @@ def predicted_model_sets(tiles_lo, tiles_hi, references: ModelBatch, L_df: float
     delta = x_to - references.x_ref[ri]
     d = np.linalg.norm(delta, axis=1)
     c_new = references.c[ri] + np.einsum("pab,pb->pa", references.A[ri], delta)
-    eps = np.stack([L_df * d, L_g * d, 0.5 * L_df * d * d], axis=1)
+    e_0, e_A = (float(v) for v in prediction_error)
+    eps = np.stack([L_df * d + e_A, L_g * d, 0.5 * L_df * d * d + e_0 + e_A * d], axis=1)
     if eps_mode == "paper":
         eps[:, 2] += L_df * d * np.linalg.norm(x_to, axis=1)
     elif eps_mode != "centered":
@@ -168,6 +174,7 @@ def label_facets(tiles_lo, tiles_hi, centers: ModelBatch, eps, input_box: Box, *
 def predicted_reachability(tiles_lo, tiles_hi, references: ModelBatch, input_box: Box, L_df: float, L_g: float,
                            *, reference: str = "nearest", max_references: int | None = MAX_REFERENCES,
                            eps_mode: str = "centered", mode: str = "l2", larger_than_entry=None,
+                           prediction_error: tuple[float, float] = (0.0, 0.0),
                            **kwargs) -> PredictedReachability:
     """Label every facet of T unidentified tiles from R identified models (paper §III-A).
 
@@ -180,7 +187,8 @@ def predicted_reachability(tiles_lo, tiles_hi, references: ModelBatch, input_box
     ``larger_than_entry`` (T, 2n) bool: demote
     CERTIFIED to UNCERTAIN there (paper §III-C). ``mode``: ``"l2"`` or ``"paper"`` (sign
     configurations, see the module docstring). ``eps_mode="paper"`` uses the paper's
-    intercept-form radii and measures the ``eps_A`` term from the origin. Other keyword arguments
+    intercept-form radii and measures the ``eps_A`` term from the origin. ``prediction_error``
+    ``(e_0, e_A)`` widens every predicted Theta (:func:`predicted_model_sets`). Other keyword arguments
     (margins, ``remainder`` per tile, ``rule``, ...) go to :func:`label_facets`.
     """
     if reference not in REFERENCES:
@@ -209,7 +217,8 @@ def predicted_reachability(tiles_lo, tiles_hi, references: ModelBatch, input_box
         if tiles.size == 0:
             break
         refs = order[tiles, rank]
-        centers, eps = predicted_model_sets(lo, hi, references, L_df, L_g, np.stack([tiles, refs], axis=1), eps_mode)
+        centers, eps = predicted_model_sets(lo, hi, references, L_df, L_g, np.stack([tiles, refs], axis=1), eps_mode,
+                                            prediction_error)
         eps_origin = np.zeros_like(centers.x_ref) if eps_mode == "paper" else None
         cert, excl = label_facets(lo[tiles], hi[tiles], centers, eps, input_box, bound=mode, eps_origin=eps_origin,
                                   facet_mask=undecided[tiles], remainder=rem[tiles] if rem.ndim else rem,

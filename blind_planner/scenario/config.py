@@ -86,6 +86,10 @@ DEFAULTS: dict[str, Any] = {
     # blind_planner.reach.edge_weights.nominal_crossing_time; docs/ARCHITECTURE.md §4.6).
     "reachability": {"exit_margin": 0.05, "side_margin": 0.05, "bounds_reference": "intersection",
                      "edge_time": "bound"},
+    # min_samples: samples per fit of a tile, m + 2 (B and c per row and one more, A leaning on the
+    # neighbour's model through the ridge; 2 (m + 1) = 6 before issue 11's family figures,
+    # docs/ARCHITECTURE.md §7.5). A prior-less fit (the bootstrap) needs at least n + m + 2, so that its
+    # residual can show pose noise (docs/ARCHITECTURE.md §4.3).
     # noise_model: auto (the position fit once the poses turn out noisy) | none (finite differences only);
     # max_velocity_error (m/s) and max_noisy_steps: readiness of the position fit
     # (blind_planner.models.identification, docs/ARCHITECTURE.md §4.3).
@@ -98,7 +102,7 @@ DEFAULTS: dict[str, Any] = {
     # predicted next state leaves its tile while the centring input alone gains ground, and a tile left
     # twice without its identifier gaining a sample (crossed in one step) is identified from its prior,
     # with the Lipschitz radii as its error bound (issue 11; false: the behaviour before).
-    "identification": {"min_samples": 6, "excitation_amplitude": 1.0, "max_condition": 1.0e3,
+    "identification": {"min_samples": 4, "excitation_amplitude": 1.0, "max_condition": 1.0e3,
                        "refit_while_driving": False, "noise_model": "auto", "max_velocity_error": 0.15,
                        "max_noisy_steps": 200, "bootstrap": "return", "hold_in_tile": True},
     # max_dropout_steps: consecutive missing poses in observed tiles bridged by dead reckoning
@@ -110,12 +114,13 @@ DEFAULTS: dict[str, Any] = {
     # docs/ARCHITECTURE.md §3 "Real time").
     # final_approach: tile_invariant (bounded least squares that keeps the next state in the target tile,
     # docs/ARCHITECTURE.md §4.9) | least_squares (the input box only; the behaviour before issue 11).
-    # unidentified_tiles: identify (every observed tile is identified on entry; the paper) |
-    # cross_certified (a tile whose policy action is certified by the Lipschitz prediction is crossed with
-    # that certificate's reach law, identified only if the robot is still in it when the fit is ready;
-    # docs/ARCHITECTURE.md §4.9 "Crossing on a prediction").
+    # unidentified_tiles: cross_certified (a tile whose policy action is certified by the Lipschitz
+    # prediction is crossed with that certificate's reach law, identified only if the robot is still in it
+    # when the fit is ready; docs/ARCHITECTURE.md §4.9 "Crossing on a prediction") | identify (every
+    # observed tile is identified on entry; the paper).
     "control": {"rate_hz": 20.0, "blind_watchdog_s": 30.0, "max_dropout_steps": 3,
-                "realtime_wait_fraction": 0.5, "final_approach": "tile_invariant", "unidentified_tiles": "identify"},
+                "realtime_wait_fraction": 0.5, "final_approach": "tile_invariant",
+                "unidentified_tiles": "cross_certified"},
     "sim": {
         "lockstep": True,
         "real_time_factor": 0.0,
