@@ -51,7 +51,7 @@ test: venv lint
 
 # The slow versions of tests that make test runs on a subset (BLIND_PLANNER_LONG=1): the lambda flip of
 # config/lambda_flip.yaml over risk seeds 0-9 x n_samples 2000, 10000 x refit false, true (80 closed loops,
-# about 20 minutes; make test flies seeds 0 and 1).
+# about 16 minutes; make test flies seeds 0 and 1).
 test-long: venv
 	BLIND_PLANNER_LONG=1 $(PY) -m pytest -q test/test_lambda_flip.py $(PYTEST_ARGS)
 
