@@ -558,7 +558,7 @@ class AbstractionBuilder:
             if self.cross_certified:
                 # controls to cross with only from a noise-free reference: a noisy one's own bound is not in
                 # the predicted Theta (docs/ARCHITECTURE.md §4.9 "Crossing on a prediction")
-                exact = np.array([r >= 0 and ref_ids[r] not in self.errors for r in res.reference[i]])
+                exact = self._noise_free_reference(ref_ids, res.reference[i])
                 controls[t] = np.where((certified & exact)[:, None, None], res.vertex_controls[i], np.nan)
         if self.cross_certified and controls:
             self._widen_crossing_controls(tiles, lo, hi, refs, ref_ids, rem, controls)
@@ -571,7 +571,8 @@ class AbstractionBuilder:
         err = self._prediction_error
         if err.e_0 <= 0.0 and err.e_A <= 0.0:
             return
-        rows = [i for i, t in enumerate(tiles) if np.isfinite(controls[t]).all(axis=(1, 2)).any()]
+        kept = {t: np.isfinite(controls[t]).all(axis=(1, 2)) for t in tiles}
+        rows = [i for i, t in enumerate(tiles) if kept[t].any()]
         if not rows:
             return
         wide = predicted_reachability.predicted_reachability(
@@ -580,10 +581,14 @@ class AbstractionBuilder:
             prediction_error=(err.e_0, err.e_A))
         for j, i in enumerate(rows):
             t = tiles[i]
-            kept = np.isfinite(controls[t]).all(axis=(1, 2))
-            ok = kept & (wide.labels[j] == predicted_reachability.CERTIFIED) & np.array(
-                [r >= 0 and ref_ids[r] not in self.errors for r in wide.reference[j]])
+            ok = kept[t] & (wide.labels[j] == predicted_reachability.CERTIFIED) \
+                & self._noise_free_reference(ref_ids, wide.reference[j])
             controls[t] = np.where(ok[:, None, None], wide.vertex_controls[j], np.nan)
+
+    def _noise_free_reference(self, ref_ids, reference_row) -> np.ndarray:
+        """(2n,) bool: facets decided by a reference identified without an error bound; crossing controls come
+        only from those (a noisy reference's own bound is not in the predicted Theta, docs/ARCHITECTURE.md §4.9)."""
+        return np.array([r >= 0 and ref_ids[r] not in self.errors for r in reference_row])
 
     def _blind_tile(self, info: TileInfo, stats: BuildStats) -> None:
         """Nominal model, inputs, outcomes and time bound for every facet of a blind tile (paper §IV-A)."""

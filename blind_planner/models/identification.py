@@ -754,9 +754,9 @@ class OnlineIdentifier:
         self.prior_weight_A = prior_weight_A
         self.min_samples = 2 * (self.m + 1) if min_samples is None else int(min_samples)
         if self.prior is None:
-            # prior-less (the bootstrap): A is nearly free, so n + m + 1 parameters per row, and the residual
-            # test that tells noise from a good fit needs a degree of freedom beyond them
-            # (identify_affine's own rule; docs/ARCHITECTURE.md §4.3)
+            # prior-less (the bootstrap): the ridge toward A = 0 is light, so A is nearly free and a row has
+            # n + m + 1 parameters; the residual test that tells noise from a good fit needs a degree of
+            # freedom beyond them (identify_affine's default count without the ridge; docs/ARCHITECTURE.md §4.3)
             self.min_samples = max(self.min_samples, self.n + self.m + 2)
         self.max_condition = max_condition
         self.max_residual = max_residual
