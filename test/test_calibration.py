@@ -110,6 +110,26 @@ def test_replay_under_the_true_dynamics_gives_the_analytic_exit(tmp_path):
     assert {(r["source"], r["exit_facet"], r["scored"]) for r in rows} == {("replay", 0, True)}
 
 
+def test_replay_plays_a_played_actions_own_inputs_even_with_the_robust_schedule(tmp_path):
+    """An action the builder marks ``played`` carries the inputs the controller plays (blind_route keeps
+    them fixed): its replay under ``risk.schedule: robust`` is the replay of exactly those inputs, while an
+    older unplayed action gets the robust inputs re-chosen (another exit time)."""
+    nominal = AffineModel(np.zeros((2, 2)), np.eye(2), np.zeros(2), np.array([0.5, 0.5]))
+    inputs = np.tile([-1.0, 0.0], (4, 1))
+    rows = {}
+    for schedule, played in (("paper", False), ("robust", True), ("robust", False)):
+        path = tmp_path / f"affine_{schedule}_{played}.yaml"
+        path.write_text(yaml.safe_dump({**AFFINE, "risk": {"schedule": schedule}}))
+        act = BlindAction(0, 9, 1.0, nominal, inputs, {9: 1.0}, {9: 1.0}, played=played)
+        group = {"key": "0123456789abcdef" * 2, "scenario": "affine", "path": str(path), "overrides": (), "seed": 0,
+                 "lambda": 1.0, "start": [0, 0], "run": "r", "version": 1, "tile": 1, "box": Box([0, 0], [1, 1]),
+                 "action": act, "entry_facet": 1, "basis": "entry", "p_ours": 0.5, "p_paper": 1.0}
+        rows[schedule, played] = cal.replay_task((group, 8))
+    times = {k: [r["exit_time_s"] for r in v] for k, v in rows.items()}
+    assert times["robust", True] == times["paper", False]
+    assert not np.allclose(times["robust", False], times["paper", False])
+
+
 def test_quick_run_writes_every_file_with_consistent_counts(tmp_path):
     out = tmp_path / "cal"
     assert cal.main(["--out", str(out), "--quick", "--scenarios", "config/ci_small.yaml",

@@ -35,3 +35,28 @@ def test_leaving_a_tile_pauses_its_identification_and_reentering_resumes_it():
     # the pair across the absence (step 3 -> step 5) is not a sample: only (1, 2) and (2, 3) are
     X, _, _ = core.identifier.samples()
     assert X.shape[0] == 2
+
+
+def test_an_identified_tile_records_the_mean_input_of_its_fit():
+    """Hovering against the drift with excited inputs about u0: the start tile's fit records its mean
+    input as the tile's operating input (risk.theta_sampling: operating_point, docs/ARCHITECTURE.md §4.7)."""
+    s = Scenario.load("config/ci_small.yaml")
+    dyn = s.dynamics()
+    core = IdentificationCore(s)
+    start_tile = core.builder.partition.locate(s.start)
+    rng = np.random.default_rng(1)
+    u0 = -np.linalg.solve(dyn.g(np.asarray(s.start)), dyn.f(np.asarray(s.start)))   # hover input at the start
+    x, u_prev, fed = np.array(s.start, dtype=float), None, []
+    for k in range(60):
+        core.step(k * DT, x.copy(), u_prev)
+        if u_prev is not None:
+            fed.append(u_prev)
+        if start_tile in core.builder.models:
+            break
+        u_prev = u0 + rng.uniform(-0.5, 0.5, 2)
+        x = x + DT * 1e-9 * (dyn.f(x) + dyn.g(x) @ u_prev)
+    assert start_tile in core.builder.models, "the start tile was never identified"
+    u_op = core.builder.operating_inputs[start_tile]
+    assert np.linalg.norm(u_op - u0) < 0.5                          # the hover input, not zero
+    # a mean of inputs fed: inside their box about u0
+    assert np.all(np.abs(u_op - u0) <= 0.5) and len(fed) > 4

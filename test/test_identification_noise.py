@@ -137,6 +137,8 @@ def test_position_fit_is_exact_on_an_affine_system_with_gaps():
     assert np.allclose(res.model.B, B, atol=1e-8) and np.allclose(res.model.c, c, atol=1e-8)
     assert np.allclose(res.model.A, A, atol=1e-6)
     assert res.error.noise_std < 1e-8 and res.error.eps_B < 1e-6
+    # the operating input is the mean input of the steps fitted, the one the error bound is about
+    assert res.operating_input is res.error.u_ref and np.all(np.abs(res.operating_input) < 1)
 
 
 def _recorded_excitation(sigma, prior=None, radii=None, steps=None):

@@ -47,14 +47,17 @@ from blind_planner.abstraction.document import (
     ObservedAction,
     TileInfo,
 )
+from blind_planner.errors import ShapeError
 from blind_planner.geometry.boxes import Box
 from blind_planner.geometry.partition import Partition, entry_facet_index
 from blind_planner.models.affine import AffineModel, ModelSet, lipschitz_radii, predicted_model_set
 from blind_planner.models.identification import IdentificationError
 from blind_planner.models.prediction_error import (
+    OperatingPointLaw,
     PredictionError,
     cross_tile_prediction_error,
     inflated_model_set,
+    operating_point_correction,
     radius_law,
 )
 from blind_planner.reach import edge_weights
@@ -197,6 +200,8 @@ class AbstractionBuilder:
         self.models: dict[int, AffineModel] = {}
         #: identification error bounds of the tiles identified from noisy poses (docs/ARCHITECTURE.md §4.3)
         self.errors: dict[int, IdentificationError] = {}
+        #: mean input (m/s) of each identified tile's fit, where its velocity is pinned (§4.7 "Sampling Theta")
+        self.operating_inputs: dict[int, np.ndarray] = {}
         self.version = 0
         #: (tile, facet) -> (reference distance, result, reference tile id, reference model)
         self._blind_cache: dict[tuple[int, int], tuple] = {}
@@ -221,7 +226,10 @@ class AbstractionBuilder:
         self.inflate_theta = rk["theta_inflation"] == "identified"
         #: empirical: the blind rollouts sample Theta with the law of the cross-tile errors (§4.7 "Sampling
         #: Theta", ModelSet.radius_law) | uniform: over the set
-        self.empirical_sampling = rk["theta_sampling"] == "empirical"
+        self.empirical_sampling = rk["theta_sampling"] in ("empirical", "operating_point")
+        #: operating_point: that law, with the samples pinned at the reference's operating input and
+        #: corrected by the cross-tile error (ModelSet.operating_law)
+        self.operating_point_sampling = rk["theta_sampling"] == "operating_point"
         #: the cross-tile prediction error of the identified models, measured at the last full build
         self._prediction_error = PredictionError()
         #: nominal-model method of the blind facets (blind.nominal_model.METHODS; "alternating_reference"
@@ -255,19 +263,37 @@ class AbstractionBuilder:
                 self.models[tid] = self.models[parent].recentered(self.partition.box(tid).center)
                 if parent in self.errors:
                     self.errors[tid] = self.errors[parent]
+                if parent in self.operating_inputs:
+                    self.operating_inputs[tid] = self.operating_inputs[parent]
         for tid in list(self.models):
             if tid not in self.partition:
                 del self.models[tid]
                 self.errors.pop(tid, None)
+                self.operating_inputs.pop(tid, None)
         return self.partition.version != before
 
-    def add_identified(self, tile_id: int, model: AffineModel, error: IdentificationError | None = None) -> None:
-        """Store a tile's model; ``error``: its identification error bound (None: noise-free fit)."""
+    def add_identified(self, tile_id: int, model: AffineModel, error: IdentificationError | None = None,
+                       operating_input=None) -> None:
+        """Store a tile's model; ``error``: its identification error bound (None: noise-free fit);
+        ``operating_input`` ``(m,)``: the mean input of its fit (None: unknown, taken as zero)."""
         self.models[tile_id] = model.recentered(self.partition.box(tile_id).center)
         if error is None:
             self.errors.pop(tile_id, None)
         else:
             self.errors[tile_id] = error
+        if operating_input is None:
+            self.operating_inputs.pop(tile_id, None)
+        else:
+            u = np.asarray(operating_input, dtype=float).reshape(-1)
+            if u.shape != (self.input_box.n,) or not np.all(np.isfinite(u)):
+                raise ShapeError(f"add_identified: operating_input of tile {tile_id} must be {self.input_box.n} "
+                                 f"finite numbers, got {np.asarray(operating_input).tolist()}")
+            self.operating_inputs[tile_id] = u
+
+    def operating_input_near(self, x) -> np.ndarray | None:
+        """The operating input of the identified tile nearest ``x`` (None: none, or not known)."""
+        near = self.nearest_identified(x)
+        return None if near is None else self.operating_inputs.get(near[0])
 
     def prior_radii_for(self, tile_id: int) -> tuple[float, float] | None:
         """``(eps_B, eps_c)`` within which :meth:`prior_for` lies of the tile's true ``(B, c)``.
@@ -322,6 +348,7 @@ class AbstractionBuilder:
         snap = copy.copy(self)
         snap.partition = copy.deepcopy(self.partition)
         snap.models, snap.errors = dict(self.models), dict(self.errors)
+        snap.operating_inputs = dict(self.operating_inputs)
         snap.target = np.array(self.target, dtype=float)
         self.version += 1          # the snapshot's build takes this version number
         return snap
@@ -662,6 +689,9 @@ class AbstractionBuilder:
         arrays = (box.lo, box.hi, c.A, c.B, c.c, c.x_ref, self.input_box.lo, self.input_box.hi,
                   np.array([theta.eps_A, theta.eps_B, theta.eps_c, self.side_margin, self.blind_exit_margin, self.dt],
                            dtype=float), np.asarray(theta.radius_law, dtype=float))
+        law = theta.operating_law
+        if law is not None:   # the operating-point law weighs the samples too
+            arrays += (np.array([np.nan]), law.operating_input, law.correction_A, law.correction_c)
         head = repr((int(tile_id), int(k), self.blind_method, self.estimator, self.n_samples, self.risk_seed,
                      self.robust_schedule, *self._blind_time_rule()))
         if entry is not None:
@@ -799,6 +829,10 @@ class AbstractionBuilder:
         theta = inflated_model_set(theta, box, distance, self._prediction_error, self.L_df, self.L_g, fit_radii)
         if self.empirical_sampling:
             theta = dataclasses.replace(theta, radius_law=radius_law(self._prediction_error))
+        if self.operating_point_sampling:
+            E, shift = operating_point_correction(self.models, self.operating_inputs, ref_id, box.center)
+            u_op = self.operating_inputs.get(ref_id, np.zeros(self.input_box.n))
+            theta = dataclasses.replace(theta, operating_law=OperatingPointLaw(u_op, E, shift))
         return theta
 
     def _blind_time_rule(self) -> tuple[str, float]:
@@ -839,11 +873,16 @@ LAW_REFRESH = 0.1
 def _radii_cover(cached: ModelSet | None, theta: ModelSet) -> bool:
     """True when ``theta``'s radii exceed the ``cached`` Theta's by at most INFLATION_REFRESH and its
     radius law (§4.7 "Sampling Theta") is the cached one's within LAW_REFRESH (both uniform, or laws of
-    equal length whose points moved at most that much)."""
+    equal length whose points moved at most that much), as is its operating-point law (both absent, or
+    :meth:`OperatingPointLaw.distance` at most LAW_REFRESH)."""
     if cached is None:
         return False
     old_law, new_law = cached.radius_law, theta.radius_law
     if len(old_law) != len(new_law) or (new_law and float(np.max(np.abs(np.subtract(new_law, old_law)))) > LAW_REFRESH):
+        return False
+    old_op, new_op = cached.operating_law, theta.operating_law
+    if (old_op is None) != (new_op is None) or (new_op is not None and new_op.distance(
+            old_op, float(theta.eps_A), float(theta.eps_B), float(theta.eps_c)) > LAW_REFRESH):
         return False
     return all(new <= old * (1 + INFLATION_REFRESH) + INFLATION_REFRESH_TOL
                for old, new in ((cached.eps_A, theta.eps_A), (cached.eps_B, theta.eps_B), (cached.eps_c, theta.eps_c)))

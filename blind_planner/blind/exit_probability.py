@@ -12,7 +12,8 @@ Two estimators, both returning :class:`ExitProbabilities`:
 Sampling: Theta is a product of Frobenius balls; each ball (dimension d) is sampled uniformly as
 ``centre + eps * U^(1/d) * g / ||g||`` with ``g`` standard normal and ``U`` uniform on [0, 1]; with a
 ``radius_law`` (docs/ARCHITECTURE.md §4.7 "Sampling Theta") every ball of a sample is at
-``centre + q eps g / ||g||`` instead, one ``q`` per sample drawn from the law.
+``centre + q eps g / ||g||`` instead, one ``q`` per sample drawn from the law; with an operating-point
+law (``ModelSet.operating_law``) those draws are pinned at the reference's operating input and corrected.
 All randomness comes from ``np.random.default_rng(seed)``.
 """
 
@@ -146,11 +147,19 @@ def _shell(rng: np.random.Generator, center: np.ndarray, radii: np.ndarray) -> n
 def sample_model_set(theta: ModelSet, n_samples: int, seed=0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Samples of Theta: ``A`` ``(N, n, n)``, ``B`` ``(N, n, m)``, ``c`` ``(N, n)`` (about
     ``theta.center.x_ref``). Uniform over the set, or with ``theta.radius_law`` at a fraction ``q`` of
-    every radius (``q`` from the law, one per sample; directions uniform). ``seed`` is an int or a
+    every radius (``q`` from the law, one per sample; directions uniform); with ``theta.operating_law``
+    those draws are then pinned and corrected (:func:`_operating_point_samples`). ``seed`` is an int or a
     ``np.random.Generator``. A, B, c are drawn in that order (after the fractions)."""
     if n_samples <= 0:
         raise ValueError(f"n_samples: must be > 0, got {n_samples}")
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    if theta.operating_law is not None:
+        return _operating_point_samples(theta, *_law_samples(theta, n_samples, rng))
+    return _law_samples(theta, n_samples, rng)
+
+
+def _law_samples(theta: ModelSet, n_samples: int, rng: np.random.Generator):
+    """Uniform over Theta, or on the shells of ``theta.radius_law``."""
     c0 = theta.center
     if theta.radius_law:
         law = np.asarray(theta.radius_law, dtype=float)
@@ -163,6 +172,27 @@ def sample_model_set(theta: ModelSet, n_samples: int, seed=0) -> tuple[np.ndarra
     B = _ball(rng, n_samples, c0.B, float(theta.eps_B))
     c = _ball(rng, n_samples, c0.c, float(theta.eps_c))
     return A, B, c
+
+
+def _clip_to_ball(dev: np.ndarray, eps: float) -> np.ndarray:
+    """``dev`` ``(N, ...)`` scaled per sample onto the Frobenius ball of radius ``eps`` where it lies outside."""
+    N = dev.shape[0]
+    norm = np.linalg.norm(dev.reshape(N, -1), axis=1)
+    scale = np.where(norm > eps, float(eps) / np.maximum(norm, np.finfo(float).tiny), 1.0)
+    return dev * scale.reshape((N,) + (1,) * (dev.ndim - 1))
+
+
+def _operating_point_samples(theta: ModelSet, A: np.ndarray, B: np.ndarray, c: np.ndarray):
+    """The ``operating_point`` law (docs/ARCHITECTURE.md §4.7 "Sampling Theta") from draws ``A, B, c`` of
+    the radius law: ``c`` follows ``B`` so that the velocity at the operating input ``u_op`` keeps only
+    its own error (``dc = dc_drawn - dB u_op``), then every sample gets the cross-tile correction
+    (``A + E``, ``c + E (x_b - x_i)``); the deviations are scaled back into Theta's balls where they
+    leave them (Theta holds the truth; the law only weighs models inside it)."""
+    law, c0 = theta.operating_law, theta.center
+    dB = B - c0.B
+    dc = c - c0.c - np.einsum("sij,j->si", dB, np.asarray(law.operating_input, dtype=float)) + law.correction_c
+    dA = A - c0.A + law.correction_A
+    return (c0.A + _clip_to_ball(dA, float(theta.eps_A)), B, c0.c + _clip_to_ball(dc, float(theta.eps_c)))
 
 
 def reach_membership(box: Box, vertex_inputs, A, B, c, x_ref) -> np.ndarray:

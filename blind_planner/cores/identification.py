@@ -260,7 +260,7 @@ class IdentificationCore:
         if prior is None or radii is None:
             return False
         error = IdentificationError(float(radii[0]), float(radii[1]), np.zeros(self.s.m), float("nan"))
-        self.builder.add_identified(tile, prior, error)
+        self.builder.add_identified(tile, prior, error, self.builder.operating_input_near(box.center))
         self.paused.pop(tile, None)
         events.append({"event": "tile_identified", "tile": tile, "method": "prior", "samples": self._samples_of(ident),
                        "steps": ident.n_steps, "passes": self.unheld_passes.get(tile, 0), "eps_B": error.eps_B,
@@ -370,7 +370,7 @@ class IdentificationCore:
         res = ident.result()
         if not res.ok or res.n_samples <= self.driving_samples_at_fit:
             return False
-        self.builder.add_identified(tile, res.model, res.error)
+        self.builder.add_identified(tile, res.model, res.error, res.operating_input)
         events.append({"event": "tile_refit", "tile": tile, "samples": res.n_samples,
                        "residual_rms": res.residual_rms, "condition": res.condition_number})
         return True
@@ -402,7 +402,7 @@ class IdentificationCore:
                                "steps": self.identifier.n_steps})
             if ready:
                 res = self.identifier.result()
-                self.builder.add_identified(self.identifier_tile, res.model, res.error)
+                self.builder.add_identified(self.identifier_tile, res.model, res.error, res.operating_input)
                 event = {"event": "tile_identified", "tile": self.identifier_tile,
                          "samples": res.n_samples, "residual_rms": res.residual_rms,
                          "condition": res.condition_number, "moved_m": self.identifier.moved_m(),

@@ -120,6 +120,11 @@ class ModelSet:
     #: law weighs models for the exit probabilities and times; it never changes what Theta certifies.
     #: Not part of ``to_dict`` (a sampling choice, not part of the set).
     radius_law: tuple[float, ...] = ()
+    #: With ``risk.theta_sampling: operating_point``, a
+    #: :class:`~blind_planner.models.prediction_error.OperatingPointLaw`: samples keep the reference's
+    #: velocity at its operating input pinned and carry the cross-tile correction; None otherwise. Also a
+    #: sampling choice, not part of ``to_dict``.
+    operating_law: object | None = None
 
     def to_dict(self) -> dict:
         return {"center": self.center.to_dict(), "eps_A": self.eps_A, "eps_B": self.eps_B, "eps_c": self.eps_c}

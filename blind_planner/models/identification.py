@@ -184,6 +184,10 @@ class IdentificationResult:
     method: str = "finite_difference"
     #: The confidence bound of a position fit (None for finite differences: no noise model).
     error: IdentificationError | None = None
+    #: ``(m,)`` m/s, the mean input of the samples fitted (None without samples): the data pin the
+    #: model's velocity ``B u + c`` down at this input far better than ``B`` and ``c`` apart
+    #: (``risk.theta_sampling: operating_point``, docs/ARCHITECTURE.md §4.7 "Sampling Theta").
+    operating_input: np.ndarray | None = None
 
     def to_dict(self) -> dict:
         return {
@@ -350,7 +354,8 @@ def identify_affine(
     reasons = _data_problems(N, min_samples, cond, max_condition)
     if not rms <= max_residual:
         reasons.append(f"residual {rms:.3g} m/s > {max_residual:.3g} m/s")
-    return IdentificationResult(model, rms, cond, N, not reasons, "; ".join(reasons), rms_out)
+    return IdentificationResult(model, rms, cond, N, not reasons, "; ".join(reasons), rms_out,
+                                operating_input=U.mean(axis=0))
 
 
 def _data_problems(count: int, min_samples: int, cond: float, max_condition: float) -> list[str]:
@@ -573,7 +578,8 @@ def identify_affine_positions(
         reasons.append(f"velocity error bound {bound:.3g} m/s > {max_velocity_error:.3g} m/s")
     rms_out = np.sqrt(rss / Phi.shape[0])
     rms = float(np.sqrt(np.sum(rss) / Phi.shape[0]))
-    return IdentificationResult(model, rms, cond, K, not reasons, "; ".join(reasons), rms_out, "positions", error)
+    return IdentificationResult(model, rms, cond, K, not reasons, "; ".join(reasons), rms_out, "positions", error,
+                                u_ref)
 
 
 # ---------------------------------------------------------------------------------------- inputs

@@ -24,7 +24,9 @@ predicted over (0.15 1/s in ``A`` and 0.06-0.08 m/s in ``c`` on the case study, 
 The same pairs say how much of such a bound the real error uses (``PredictionError.usage``: per
 ordered pair and input, the ratio of the residual to ``L_g d ||u|| + 1/2 L_df d^2 + e_A d``, in [0, 1]);
 :func:`radius_law` turns them into the Monte-Carlo law over Theta of ``risk.theta_sampling:
-empirical`` (docs/ARCHITECTURE.md §4.7 "Sampling Theta").
+empirical`` (docs/ARCHITECTURE.md §4.7 "Sampling Theta"); :func:`operating_point_correction` and
+:class:`OperatingPointLaw` add the pinned velocity and the first-order cross-tile correction of
+``risk.theta_sampling: operating_point``.
 """
 
 from __future__ import annotations
@@ -123,6 +125,65 @@ def radius_law(error: PredictionError) -> tuple[float, ...]:
     return tuple(float(v) for v in np.clip(np.ceil(q / RADIUS_LAW_STEP - 1e-9) * RADIUS_LAW_STEP, 0.0, 1.0))
 
 
+@dataclass(frozen=True)
+class OperatingPointLaw:
+    """The parts of the ``risk.theta_sampling: operating_point`` law over a blind tile's Theta beyond the
+    radius law (docs/ARCHITECTURE.md §4.7 "Sampling Theta"; not in the paper).
+
+    ``operating_input`` ``(m,)`` m/s: the mean input of the reference tile's fit, where its velocity
+    ``B u + c`` is pinned, so a sampled ``B`` error ``dB`` moves ``c`` by ``-dB u_op`` with it;
+    ``correction_A`` ``(n, n)`` 1/s and ``correction_c`` ``(n,)`` m/s: the first-order error of the
+    reference's prediction that the other identified tiles show (:func:`operating_point_correction`),
+    added to every sample (zeros below ``n + 1`` other tiles spanning the space)."""
+
+    operating_input: np.ndarray
+    correction_A: np.ndarray
+    correction_c: np.ndarray
+
+    def distance(self, other: OperatingPointLaw, eps_A: float, eps_B: float, eps_c: float) -> float:
+        """How far the two laws' samples can move apart, as a fraction of Theta's radii: the largest of
+        ``||dE|| / eps_A``, ``||d correction_c|| / eps_c`` and ``eps_B ||d u_op|| / eps_c`` (inf for
+        different shapes)."""
+        if self.operating_input.shape != other.operating_input.shape or \
+                self.correction_A.shape != other.correction_A.shape:
+            return float("inf")
+
+        def share(value: float, radius: float) -> float:
+            return float(value / radius) if radius > 0 else (0.0 if value == 0 else float("inf"))
+
+        return max(share(float(np.linalg.norm(self.correction_A - other.correction_A)), eps_A),
+                   share(float(np.linalg.norm(self.correction_c - other.correction_c)), eps_c),
+                   share(eps_B * float(np.linalg.norm(self.operating_input - other.operating_input)), eps_c))
+
+
+def operating_point_correction(models: Mapping[int, AffineModel], operating_inputs: Mapping[int, np.ndarray],
+                               reference: int, x_to) -> tuple[np.ndarray, np.ndarray]:
+    """``(E, E (x_to - x_i))``: the first-order error of predicting velocities from ``reference``'s model
+    (tile ``i``, about its centre ``x_i``), measured on the other identified ``models``.
+
+    For every other tile ``j`` (centre ``x_j``, operating input ``u_j``, zeros when unknown) the residual
+    ``r_j = (c_j + B_j u_j) - (c_i + A_i (x_j - x_i) + B_i u_j)`` compares the two models where ``j``'s
+    data pin its velocity; ``E`` ``(n, n)`` is the least-squares fit ``r_j ~ E (x_j - x_i)``. An
+    identified ``A`` is mostly its ridge's (its data spread a few centimetres, §4.0), so the gradient
+    of the field between tiles shows up here, not in ``A_i``. Zeros with fewer than ``n + 1`` other
+    tiles or displacements that do not span the space (no check of the fit is then possible)."""
+    ref = models[reference]
+    n = ref.n
+    others = [j for j in sorted(models) if j != reference]
+    zero = (np.zeros((n, n)), np.zeros(n))
+    if len(others) < n + 1:
+        return zero
+    D = np.array([models[j].x_ref - ref.x_ref for j in others])                      # (K, n)
+    if np.linalg.matrix_rank(D) < n:
+        return zero
+    R = []
+    for j, d in zip(others, D):
+        u = np.asarray(operating_inputs.get(j, np.zeros(ref.m)), dtype=float)
+        R.append((models[j].c + models[j].B @ u) - (ref.c + ref.A @ d + ref.B @ u))
+    E = np.linalg.lstsq(D, np.array(R), rcond=None)[0].T                             # (n, n)
+    return E, E @ (np.asarray(x_to, dtype=float) - ref.x_ref)
+
+
 def inflated_model_set(theta: ModelSet, box: Box, distance: float, error: PredictionError,
                        L_df: float, L_g: float, fit_radii: tuple[float, float] = (0.0, 0.0)) -> ModelSet:
     """Theta of a blind tile ``box`` predicted ``distance`` metres from its reference, inflated by the
@@ -141,4 +202,5 @@ def inflated_model_set(theta: ModelSet, box: Box, distance: float, error: Predic
                     float(theta.eps_c + error.at(distance) + eps_c_fit + 0.5 * L_df * r * r))
 
 
-__all__ = ["PredictionError", "cross_tile_prediction_error", "inflated_model_set", "pair_excess", "radius_law"]
+__all__ = ["OperatingPointLaw", "PredictionError", "cross_tile_prediction_error", "inflated_model_set",
+           "operating_point_correction", "pair_excess", "radius_law"]

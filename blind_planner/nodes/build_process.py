@@ -5,7 +5,8 @@ would share the identification node's interpreter lock with the callbacks and co
 priority with the processes of the control loop. :class:`BuildProcess` runs it in a spawned child
 instead, ``nice``-d by :data:`BUILD_NICE`, so the kernel gives the control loop the CPU first and the
 build what is left. The child keeps its own builder (and so its blind-facet caches) across builds;
-each job sends the builder's state (partition, models, identification errors, target, version).
+each job sends the builder's state (partition, models, identification errors, operating inputs, target,
+version).
 
 The child ignores SIGINT (the node stops it on shutdown; a Ctrl-C reaches the whole process group),
 and on Linux dies with its parent (``PR_SET_PDEATHSIG``), so it never outlives the node.
@@ -49,8 +50,9 @@ def _serve(conn, scenario_data: dict, nice: int) -> None:  # pragma: no cover - 
         except (EOFError, OSError):
             return
         try:
-            partition, models, errors, target, version, stamp = job
+            partition, models, errors, operating_inputs, target, version, stamp = job
             builder.partition, builder.models, builder.errors = partition, models, errors
+            builder.operating_inputs = operating_inputs
             builder.target, builder.version = target, version
             abstraction = builder.build(stamp)
             conn.send((True, (abstraction, builder.stats)))
@@ -96,8 +98,8 @@ class BuildProcess:
         """``(abstraction, stats)`` of a full build of ``builder``'s state (a snapshot: it takes the
         snapshot's reserved version)."""
         self._wait_ready()
-        self._conn.send((builder.partition, builder.models, builder.errors, builder.target, builder.version,
-                         int(stamp_ns)))
+        self._conn.send((builder.partition, builder.models, builder.errors, builder.operating_inputs, builder.target,
+                         builder.version, int(stamp_ns)))
         return self._recv()
 
     def close(self, timeout_s: float = 2.0) -> None:

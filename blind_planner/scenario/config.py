@@ -61,7 +61,9 @@ DEFAULTS: dict[str, Any] = {
         "theta_inflation": "identified",
         # Monte-Carlo law over Theta for the blind rollouts (docs/ARCHITECTURE.md §4.7 "Sampling Theta"):
         # uniform (over the set, the paper's measure) | empirical (each sampled model as far out in its
-        # Theta as the identified tiles' cross-tile errors reach in theirs; needs theta_inflation identified).
+        # Theta as the identified tiles' cross-tile errors reach in theirs; needs theta_inflation identified) |
+        # operating_point (that law, with each sample's velocity pinned at the reference's operating input
+        # and the cross-tile first-order correction added; also needs theta_inflation identified).
         "theta_sampling": "uniform",
         "n_samples": 10000,
         "failure_cost": 1000.0,
@@ -163,7 +165,7 @@ _ENUMS = {
     "exploration.uncertified_facets": ("explore", "exclude"),
     "risk.entry_outcomes": ("conditioned", "pooled"),
     "risk.theta_inflation": ("identified", "none"),
-    "risk.theta_sampling": ("uniform", "empirical"),
+    "risk.theta_sampling": ("uniform", "empirical", "operating_point"),
     "risk.cost_model": ("recovery", "paper"),
     "risk.schedule": ("robust", "paper"),
     "risk.blind_time": ("mean", "quantile", "margin"),
@@ -355,8 +357,9 @@ def validate(raw: Any, source: str = "") -> dict:
     rk = sc.get("risk")
     if isinstance(rk, dict) and rk.get("entry_outcomes", "") is None:   # the documented default (DEFAULTS)
         rk["entry_outcomes"] = "pooled" if rk.get("estimator") == "paper" else "conditioned"
-    if isinstance(rk, dict) and rk.get("theta_sampling") == "empirical" and rk.get("theta_inflation") == "none":
-        problems.append(("risk.theta_sampling", "empirical needs risk.theta_inflation: identified (its law comes "
+    law = rk.get("theta_sampling") if isinstance(rk, dict) else None
+    if law in ("empirical", "operating_point") and rk.get("theta_inflation") == "none":
+        problems.append(("risk.theta_sampling", f"{law} needs risk.theta_inflation: identified (its law comes "
                                                 "from the cross-tile prediction errors), got theta_inflation none"))
     check(_POSITIVE, lambda v: _is_number(v) and v > 0, "must be a positive number")
     check(_NON_NEGATIVE, lambda v: _is_number(v) and v >= 0, "must be a non-negative number")

@@ -344,13 +344,14 @@ def random_facet_points(box: Box, facet: int, n: int, rng: np.random.Generator) 
 
 def replay_action(scenario: Scenario, box: Box, action: BlindAction, entry: int, n: int,
                   rng: np.random.Generator) -> list[dict]:
-    """Replay the schedule the controller plays for ``action`` (one leg; robust inputs with
+    """Replay the schedule the controller plays for ``action`` (one leg: the builder's inputs when
+    ``action.played``, as :mod:`~blind_planner.cores.blind_route` plays them; otherwise robust inputs with
     ``risk.schedule: robust``) under the scenario's TRUE dynamics from ``n`` random points of facet
     ``entry``: per point ``{"entry_point", "entry_offset", "observed_facet" (-1: none within
     blind_times.TIME_CAP_S), "exit_time_s"}``."""
-    legs = [Leg(box, action.facet, action.nominal, action.vertex_inputs)]
-    if scenario["risk.schedule"] == "robust":
-        legs = robust_legs(legs, scenario.input_box)   # what build_schedule(robust=True) plays, chosen once
+    legs = [Leg(box, action.facet, action.nominal, action.vertex_inputs, fixed=bool(getattr(action, "played", False)))]
+    if scenario["risk.schedule"] == "robust":   # older documents: the controller re-chooses the inputs
+        legs = robust_legs(legs, scenario.input_box)   # a fixed (played) leg keeps its inputs
     out = []
     for x0 in random_facet_points(box, entry, n, rng):
         played = build_schedule(x0, legs, scenario.dt, MAX_SCHEDULE_TIME_S)
