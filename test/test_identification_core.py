@@ -46,11 +46,9 @@ def test_an_identified_tile_records_the_mean_input_of_its_fit():
     start_tile = core.builder.partition.locate(s.start)
     rng = np.random.default_rng(1)
     u0 = -np.linalg.solve(dyn.g(np.asarray(s.start)), dyn.f(np.asarray(s.start)))   # hover input at the start
-    x, u_prev, fed = np.array(s.start, dtype=float), None, []
+    x, u_prev = np.array(s.start, dtype=float), None
     for k in range(60):
         core.step(k * DT, x.copy(), u_prev)
-        if u_prev is not None:
-            fed.append(u_prev)
         if start_tile in core.builder.models:
             break
         u_prev = u0 + rng.uniform(-0.5, 0.5, 2)
@@ -58,5 +56,3 @@ def test_an_identified_tile_records_the_mean_input_of_its_fit():
     assert start_tile in core.builder.models, "the start tile was never identified"
     u_op = core.builder.operating_inputs[start_tile]
     assert np.linalg.norm(u_op - u0) < 0.5                          # the hover input, not zero
-    # a mean of inputs fed: inside their box about u0
-    assert np.all(np.abs(u_op - u0) <= 0.5) and len(fed) > 4

@@ -142,11 +142,7 @@ class OperatingPointLaw:
 
     def distance(self, other: OperatingPointLaw, eps_A: float, eps_B: float, eps_c: float) -> float:
         """How far the two laws' samples can move apart, as a fraction of Theta's radii: the largest of
-        ``||dE|| / eps_A``, ``||d correction_c|| / eps_c`` and ``eps_B ||d u_op|| / eps_c`` (inf for
-        different shapes)."""
-        if self.operating_input.shape != other.operating_input.shape or \
-                self.correction_A.shape != other.correction_A.shape:
-            return float("inf")
+        ``||dE|| / eps_A``, ``||d correction_c|| / eps_c`` and ``eps_B ||d u_op|| / eps_c``."""
 
         def share(value: float, radius: float) -> float:
             return float(value / radius) if radius > 0 else (0.0 if value == 0 else float("inf"))
@@ -177,9 +173,9 @@ def operating_point_correction(models: Mapping[int, AffineModel], operating_inpu
     if np.linalg.matrix_rank(D) < n:
         return zero
     R = []
-    for j, d in zip(others, D):
-        u = np.asarray(operating_inputs.get(j, np.zeros(ref.m)), dtype=float)
-        R.append((models[j].c + models[j].B @ u) - (ref.c + ref.A @ d + ref.B @ u))
+    for j in others:   # both models at j's centre and operating input
+        x_j, u = models[j].x_ref, np.asarray(operating_inputs.get(j, np.zeros(ref.m)), dtype=float)
+        R.append(models[j].velocity(x_j, u) - ref.velocity(x_j, u))
     E = np.linalg.lstsq(D, np.array(R), rcond=None)[0].T                             # (n, n)
     return E, E @ (np.asarray(x_to, dtype=float) - ref.x_ref)
 

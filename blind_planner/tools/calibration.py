@@ -349,7 +349,7 @@ def replay_action(scenario: Scenario, box: Box, action: BlindAction, entry: int,
     ``risk.schedule: robust``) under the scenario's TRUE dynamics from ``n`` random points of facet
     ``entry``: per point ``{"entry_point", "entry_offset", "observed_facet" (-1: none within
     blind_times.TIME_CAP_S), "exit_time_s"}``."""
-    legs = [Leg(box, action.facet, action.nominal, action.vertex_inputs, fixed=bool(getattr(action, "played", False)))]
+    legs = [Leg(box, action.facet, action.nominal, action.vertex_inputs, fixed=action.played)]
     if scenario["risk.schedule"] == "robust":   # older documents: the controller re-chooses the inputs
         legs = robust_legs(legs, scenario.input_box)   # a fixed (played) leg keeps its inputs
     out = []
