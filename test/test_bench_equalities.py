@@ -12,6 +12,7 @@ Speed is measured by ``make bench``, never asserted here.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import os
 import sys
@@ -20,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from blind_planner.abstraction.document import BOUNDARY
+from blind_planner.abstraction.document import BOUNDARY, EXPLORABLE
 from blind_planner.errors import OrchestratorError
 from blind_planner.models.affine import predicted_model_set
 from blind_planner.reach import facet as reach_facet
@@ -126,6 +127,23 @@ def test_compare_labels_counts_a_mismatch(case_study_builder):
     assert mismatched == 0 and compared == sum(lab != BOUNDARY for lab in labels[t]) and closest == 0.5
     labels[t][k] = rh.UNCERTAIN
     assert rh.compare_labels(abstraction, labels, t_min)[1] == 1
+
+
+def test_compare_labels_reads_explorable_as_the_excluded_label_it_replaced(case_study_builder):
+    b, abstraction = case_study_builder
+    t = next(t for t, info in abstraction.tiles.items()
+             if not info.blind and any(lab != BOUNDARY for lab in info.facet_labels))
+    k = next(k for k, lab in enumerate(abstraction.tiles[t].facet_labels) if lab != BOUNDARY)
+    tiles = dict(abstraction.tiles)
+    relabelled = list(tiles[t].facet_labels)
+    relabelled[k] = EXPLORABLE
+    tiles[t] = dataclasses.replace(tiles[t], facet_labels=relabelled)
+    ours = dataclasses.replace(abstraction, tiles=tiles)
+    labels, t_min = {t: list(relabelled)}, {t: [0.5] * len(relabelled)}
+    labels[t][k] = rh.EXCLUDED
+    assert rh.compare_labels(ours, labels, t_min)[1] == 0
+    labels[t][k] = rh.CERTIFIED
+    assert rh.compare_labels(ours, labels, t_min)[1] == 1
 
 
 # ------------------------------------------------------------------------------------------ process tools

@@ -230,6 +230,8 @@ class AbstractionBuilder:
         #: operating_point: that law, with the samples pinned at the reference's operating input and
         #: corrected by the cross-tile error (ModelSet.operating_law)
         self.operating_point_sampling = rk["theta_sampling"] == "operating_point"
+        #: central | facet: where the conditioned rollouts enter a facet (§4.7 "Entry-conditioned outcomes")
+        self.entry_states = str(rk["entry_states"])
         #: the cross-tile prediction error of the identified models, measured at the last full build
         self._prediction_error = PredictionError()
         #: nominal-model method of the blind facets (blind.nominal_model.METHODS; "alternating_reference"
@@ -695,7 +697,7 @@ class AbstractionBuilder:
         head = repr((int(tile_id), int(k), self.blind_method, self.estimator, self.n_samples, self.risk_seed,
                      self.robust_schedule, *self._blind_time_rule()))
         if entry is not None:
-            head += repr(("entry", int(entry), exit_probability_spread()))
+            head += repr(("entry", int(entry), exit_probability_spread(), self.entry_states))
         return head.encode() + b"".join(np.ascontiguousarray(a, dtype=float).tobytes() for a in arrays)
 
     def _solve_blind_facet(self, tile_id: int, box: Box, k: int, theta: ModelSet) -> BlindFacetSolution | None:
@@ -714,7 +716,7 @@ class AbstractionBuilder:
                              solved: BlindFacetSolution) -> dict[int, EntryOutcome]:
         """Outcomes and time of the action ``(tile, k)`` (pooled result ``solved``) entered through each
         facet of ``js`` (docs/ARCHITECTURE.md §4.7 "Entry-conditioned outcomes"), each cached by the facet's
-        key plus its entry. Rollouts from :func:`~blind_planner.blind.exit_probability.facet_entry_states`
+        key plus its entry. Rollouts from :func:`~blind_planner.blind.exit_probability.entry_states_of`
         (seed :func:`blind_entry_seed`; the entries not cached are rolled out together) give the
         probabilities and the time; with ``risk.estimator: paper`` the probabilities are the paper's
         (they do not depend on the entry). An entry from which no rollout sample leaves the tile is left
@@ -735,7 +737,7 @@ class AbstractionBuilder:
             rolls = exit_probability.tile_entries_rollout_probabilities(
                 box, k, todo, sol, theta, self.dt, n_samples=self.n_samples,
                 seeds=[blind_entry_seed(self.risk_seed, tile_id, k, j) for j in todo], robust=False,
-                input_box=self.input_box)
+                input_box=self.input_box, entry_states=self.entry_states)
             for j, roll in rolls.items():
                 t_mean, t_q = roll.mean_exit_time, roll.exit_time_quantile(q)
                 T = {"margin": solved.worst_case_time, "mean": t_mean, "quantile": t_q}[rule]

@@ -52,6 +52,10 @@ DEFAULTS: dict[str, Any] = {
         # pooled (one outcome per action, pooled over entries at every other facet: the behaviour before
         # issue 14). Unset (null): conditioned, except pooled with estimator paper (the paper's method).
         "entry_outcomes": None,
+        # Where the conditioned rollouts enter a facet (docs/ARCHITECTURE.md §4.7 "Entry-conditioned
+        # outcomes"): central (the facet centre and the points halfway to its corners) | facet (a grid of
+        # midpoints over the whole facet: an entry point uniform over it). Needs entry_outcomes conditioned.
+        "entry_states": "central",
         "cost_model": "recovery",    # recovery (ours) | paper (eq. costUnobserved)
         "schedule": "robust",        # robust (ours) | paper (eq. openLoopcontroller)
         # Theta of a blind tile (docs/ARCHITECTURE.md §4.7 "Theta from identified models"): identified (ours;
@@ -164,6 +168,7 @@ _ENUMS = {
     "risk.estimator": ("rollout", "paper"),
     "exploration.uncertified_facets": ("explore", "exclude"),
     "risk.entry_outcomes": ("conditioned", "pooled"),
+    "risk.entry_states": ("central", "facet"),
     "risk.theta_inflation": ("identified", "none"),
     "risk.theta_sampling": ("uniform", "empirical", "operating_point"),
     "risk.cost_model": ("recovery", "paper"),
@@ -357,6 +362,9 @@ def validate(raw: Any, source: str = "") -> dict:
     rk = sc.get("risk")
     if isinstance(rk, dict) and rk.get("entry_outcomes", "") is None:   # the documented default (DEFAULTS)
         rk["entry_outcomes"] = "pooled" if rk.get("estimator") == "paper" else "conditioned"
+    if isinstance(rk, dict) and rk.get("entry_states") == "facet" and rk.get("entry_outcomes") == "pooled":
+        problems.append(("risk.entry_states", "facet places the entry states of conditioned outcomes; it needs "
+                                              "risk.entry_outcomes: conditioned, got entry_outcomes pooled"))
     law = rk.get("theta_sampling") if isinstance(rk, dict) else None
     if law in ("empirical", "operating_point") and rk.get("theta_inflation") == "none":
         problems.append(("risk.theta_sampling", f"{law} needs risk.theta_inflation: identified (its law comes "

@@ -234,8 +234,12 @@ def partition_labels(builder) -> tuple[dict[int, list[str]], dict[int, list[floa
 
 def compare_labels(abstraction, labels: dict, t_min: dict) -> tuple[int, int, float]:
     """Facet labels of ``abstraction`` against the HiGHS ``labels`` on every facet with a neighbour:
-    ``(facets compared, mismatches, smallest |t_min|)`` (how close the LP verdicts come to their threshold)."""
-    from blind_planner.abstraction.document import BOUNDARY
+    ``(facets compared, mismatches, smallest |t_min|)`` (how close the LP verdicts come to their threshold).
+
+    Ours EXPLORABLE counts as EXCLUDED: it is a relabel of an EXCLUDED facet of an identified tile that
+    the fit reaches under relaxed margins (docs/ARCHITECTURE.md §4.11), which the LP conditions here do
+    not know; it is compared with HiGHS as the EXCLUDED label it replaced."""
+    from blind_planner.abstraction.document import BOUNDARY, EXPLORABLE
 
     compared, mismatched, closest = 0, 0, float("inf")
     for t, lab in labels.items():
@@ -244,7 +248,7 @@ def compare_labels(abstraction, labels: dict, t_min: dict) -> tuple[int, int, fl
             if ours[k] == BOUNDARY:
                 continue
             compared += 1
-            mismatched += ours[k] != ref
+            mismatched += (EXCLUDED if ours[k] == EXPLORABLE else ours[k]) != ref
             if np.isfinite(t_min[t][k]):
                 closest = min(closest, abs(float(t_min[t][k])))
     return compared, mismatched, closest
