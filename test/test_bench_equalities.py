@@ -139,11 +139,12 @@ def test_compare_labels_reads_explorable_as_the_excluded_label_it_replaced(case_
     relabelled[k] = EXPLORABLE
     tiles[t] = dataclasses.replace(tiles[t], facet_labels=relabelled)
     ours = dataclasses.replace(abstraction, tiles=tiles)
-    labels, t_min = {t: list(relabelled)}, {t: [0.5] * len(relabelled)}
-    labels[t][k] = rh.EXCLUDED
+    reference = [rh.EXCLUDED if lab == EXPLORABLE else lab for lab in relabelled]   # what HiGHS would say
+    labels, t_min = {t: reference}, {t: [0.5] * len(relabelled)}
     assert rh.compare_labels(ours, labels, t_min)[1] == 0
-    labels[t][k] = rh.CERTIFIED
-    assert rh.compare_labels(ours, labels, t_min)[1] == 1
+    for other in (rh.CERTIFIED, rh.UNCERTAIN):
+        labels[t][k] = other
+        assert rh.compare_labels(ours, labels, t_min)[1] == 1
 
 
 # ------------------------------------------------------------------------------------------ process tools

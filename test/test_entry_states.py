@@ -9,16 +9,17 @@ import pytest
 from test_entry_outcomes import B1, B2, TINY  # the 4 x 3 grid with two blind tiles
 
 from blind_planner.abstraction.builder import AbstractionBuilder
+from blind_planner.abstraction.document import Abstraction
 from blind_planner.blind import exit_probability as ep
 from blind_planner.blind.schedule import MAX_SCHEDULE_TIME_S, Leg, build_schedule
 from blind_planner.geometry.boxes import Box
 from blind_planner.models.affine import AffineModel, ModelSet
-from blind_planner.scenario.config import Scenario, ScenarioError
+from blind_planner.scenario.config import _ENUMS, Scenario, ScenarioError
 from blind_planner.tools.calibration import random_facet_points
 from blind_planner.tools.oracle import identify_with_true_models
 
 
-def test_the_grid_covers_the_facet_in_equal_strata():
+def test_the_grid_covers_the_facet_in_equal_strata(monkeypatch):
     box = Box(np.array([0.0, -1.0]), np.array([2.0, 1.0]))
     pts = ep.facet_grid_entry_states(box, 0)              # facet -x1: x1 = 0, x2 free over [-1, 1]
     assert pts.shape == (ep.ENTRY_GRID, 2)
@@ -29,9 +30,10 @@ def test_the_grid_covers_the_facet_in_equal_strata():
     assert all(box.contains(p) for p in top)
     cube = Box(np.zeros(3), np.ones(3))
     grid = ep.facet_grid_entry_states(cube, 5, points=3)  # +x3: a 3 x 3 grid on the top face
-    assert grid.shape == (9, 3)
-    np.testing.assert_allclose(grid.mean(axis=0), cube.facet_center(5), atol=1e-8)
-    assert len({tuple(np.round(p, 9)) for p in grid}) == 9
+    thirds = [1 / 6, 1 / 2, 5 / 6]
+    np.testing.assert_allclose(grid, [[a, b, 1.0] for a in thirds for b in thirds], atol=1e-8)
+    monkeypatch.setattr(ep, "ENTRY_GRID", 2)              # the default grid size is read at call time
+    assert ep.entry_states_of(cube, 5, "facet").shape == (4, 3)
     with pytest.raises(ValueError, match="entry_facet"):
         ep.facet_grid_entry_states(box, 4)
     with pytest.raises(ValueError, match="points"):
@@ -43,17 +45,15 @@ def test_the_grid_covers_the_facet_in_equal_strata():
 def test_a_step_in_the_outcome_is_weighed_by_facet_length_only_with_the_facet_grid():
     """Constant drift (1, 0.45) m/s across the unit box, no uncertainty: entered through -x1 at height y
     the state leaves +x1 iff y < 0.55 (by hand), so an entry uniform on the facet leaves +x1 with 0.55.
-    The central states (y = 0.25, 0.5, 0.75) give 2/3; the grid (y = 0.1, ..., 0.9) gives 3/5, within
-    one stratum (1/5) of 0.55."""
+    The central states (y = 0.25, 0.5, 0.75) give 2/3; the grid (y = 0.1, ..., 0.9) gives 3/5."""
     box = Box(np.zeros(2), np.ones(2))
     model = AffineModel(np.zeros((2, 2)), np.zeros((2, 2)), np.array([1.0, 0.45]), box.center)
     sol = SimpleNamespace(admissible=True, model=model, vertex_inputs=np.zeros((4, 2)))
     theta = ModelSet(model, 0.0, 0.0, 0.0)
     p = {rule: ep.tile_entries_rollout_probabilities(box, 1, [0], sol, theta, 0.05, n_samples=500,
-                                                     entry_states=rule)[0].p for rule in ep.ENTRY_STATE_RULES}
+                                                     entry_rule=rule)[0].p for rule in ep.ENTRY_STATE_RULES}
     assert p["central"][1] == pytest.approx(2 / 3) and p["central"][3] == pytest.approx(1 / 3)
     assert p["facet"][1] == pytest.approx(3 / 5) and p["facet"][3] == pytest.approx(2 / 5)
-    assert abs(p["facet"][1] - 0.55) <= 1 / ep.ENTRY_GRID
 
 
 def test_the_key_defaults_to_central_and_is_checked():
@@ -61,11 +61,18 @@ def test_the_key_defaults_to_central_and_is_checked():
     assert Scenario.from_dict(TINY, ["risk.entry_states=facet"])["risk.entry_states"] == "facet"
     with pytest.raises(ScenarioError, match="risk.entry_states"):
         Scenario.from_dict(TINY, ["risk.entry_states=corners"])
-    with pytest.raises(ScenarioError, match="risk.entry_states.*entry_outcomes: conditioned"):
+    with pytest.raises(ScenarioError, match="risk.entry_states.*entry_outcomes: conditioned") as err:
         Scenario.from_dict(TINY, ["risk.entry_states=facet", "risk.entry_outcomes=pooled"])
+    assert "resolved from" not in str(err.value)
+    with pytest.raises(ScenarioError, match="resolved from risk.estimator: paper"):   # pooled by default there
+        Scenario.from_dict(TINY, ["risk.entry_states=facet", "risk.estimator=paper"])
+    paper = Scenario.from_dict(TINY, ["risk.entry_states=facet", "risk.estimator=paper",
+                                      "risk.entry_outcomes=conditioned"])
+    assert paper["risk.entry_states"] == "facet"
+    assert tuple(_ENUMS["risk.entry_states"]) == ep.ENTRY_STATE_RULES
 
 
-def _built(rule: str):
+def _built(rule: str) -> tuple[Scenario, AbstractionBuilder, Abstraction]:
     s = Scenario.from_dict(TINY, [f"risk.entry_states={rule}"])
     b = AbstractionBuilder(s)
     identify_with_true_models(b, s.dynamics(), [b.partition.locate(s.start)])

@@ -231,7 +231,7 @@ class AbstractionBuilder:
         #: corrected by the cross-tile error (ModelSet.operating_law)
         self.operating_point_sampling = rk["theta_sampling"] == "operating_point"
         #: central | facet: where the conditioned rollouts enter a facet (§4.7 "Entry-conditioned outcomes")
-        self.entry_states = str(rk["entry_states"])
+        self.entry_rule = str(rk["entry_states"])
         #: the cross-tile prediction error of the identified models, measured at the last full build
         self._prediction_error = PredictionError()
         #: nominal-model method of the blind facets (blind.nominal_model.METHODS; "alternating_reference"
@@ -697,7 +697,7 @@ class AbstractionBuilder:
         head = repr((int(tile_id), int(k), self.blind_method, self.estimator, self.n_samples, self.risk_seed,
                      self.robust_schedule, *self._blind_time_rule()))
         if entry is not None:
-            head += repr(("entry", int(entry), exit_probability_spread(), self.entry_states))
+            head += repr(("entry", int(entry), *exit_probability_spread(), self.entry_rule))
         return head.encode() + b"".join(np.ascontiguousarray(a, dtype=float).tobytes() for a in arrays)
 
     def _solve_blind_facet(self, tile_id: int, box: Box, k: int, theta: ModelSet) -> BlindFacetSolution | None:
@@ -737,7 +737,7 @@ class AbstractionBuilder:
             rolls = exit_probability.tile_entries_rollout_probabilities(
                 box, k, todo, sol, theta, self.dt, n_samples=self.n_samples,
                 seeds=[blind_entry_seed(self.risk_seed, tile_id, k, j) for j in todo], robust=False,
-                input_box=self.input_box, entry_states=self.entry_states)
+                input_box=self.input_box, entry_rule=self.entry_rule)
             for j, roll in rolls.items():
                 t_mean, t_q = roll.mean_exit_time, roll.exit_time_quantile(q)
                 T = {"margin": solved.worst_case_time, "mean": t_mean, "quantile": t_q}[rule]
@@ -890,10 +890,11 @@ def _radii_cover(cached: ModelSet | None, theta: ModelSet) -> bool:
                for old, new in ((cached.eps_A, theta.eps_A), (cached.eps_B, theta.eps_B), (cached.eps_c, theta.eps_c)))
 
 
-def exit_probability_spread() -> float:
-    """The entry-point spread of the conditioned rollouts (part of their cache key)."""
-    from blind_planner.blind.exit_probability import ENTRY_SPREAD
-    return float(ENTRY_SPREAD)
+def exit_probability_spread() -> tuple[float, int]:
+    """The entry-point spread of the conditioned rollouts' ``central`` states and the points per axis of
+    their ``facet`` grid (part of their cache key)."""
+    from blind_planner.blind.exit_probability import ENTRY_GRID, ENTRY_SPREAD
+    return float(ENTRY_SPREAD), int(ENTRY_GRID)
 
 
 def _with_intended(outcomes: dict, intended: int) -> dict:

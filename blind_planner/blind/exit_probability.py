@@ -668,12 +668,13 @@ ENTRY_GRID = 5
 ENTRY_STATE_RULES = ("central", "facet")
 
 
-def facet_grid_entry_states(box: Box, entry_facet: int, points: int = ENTRY_GRID, inset: float = 1e-9) -> np.ndarray:
+def facet_grid_entry_states(box: Box, entry_facet: int, points: int | None = None, inset: float = 1e-9) -> np.ndarray:
     """``(points^(n-1), n)`` entry states covering facet ``entry_facet``: the midpoints of ``points``
     equal strata along each of its free axes (offsets ``(2 i + 1) / points - 1`` of the half-width),
-    moved ``inset`` (relative) inside. Equal weights make the pooled rollout the midpoint rule for an
-    entry point uniform over the facet (``risk.entry_states: facet``, docs/ARCHITECTURE.md §4.7
-    "Entry-conditioned outcomes")."""
+    moved ``inset`` (relative) inside; ``points`` defaults to :data:`ENTRY_GRID` (read at call time).
+    Equal weights make the pooled rollout the midpoint rule for an entry point uniform over the facet
+    (``risk.entry_states: facet``, docs/ARCHITECTURE.md §4.7 "Entry-conditioned outcomes")."""
+    points = ENTRY_GRID if points is None else points
     if not 0 <= int(entry_facet) < 2 * box.n:
         raise ValueError(f"entry_facet: expected a facet index in [0, {2 * box.n}), got {entry_facet}")
     if int(points) < 1:
@@ -681,8 +682,8 @@ def facet_grid_entry_states(box: Box, entry_facet: int, points: int = ENTRY_GRID
     axis, _ = facet_axis_side(int(entry_facet))
     free = [a for a in range(box.n) if a != axis]
     offsets = (2.0 * np.arange(int(points)) + 1.0) / int(points) - 1.0
-    grid = np.stack(np.meshgrid(*([offsets] * len(free)), indexing="ij"), axis=-1).reshape(-1, len(free)) \
-        if free else np.zeros((1, 0))
+    grid = (np.stack(np.meshgrid(*([offsets] * len(free)), indexing="ij"), axis=-1).reshape(-1, len(free))
+            if free else np.zeros((1, 0)))
     pts = np.repeat(box.facet_center(int(entry_facet))[None], len(grid), axis=0)
     pts[:, free] += grid * (box.size[free] / 2.0)[None, :]
     return pts + inset * (box.center[None, :] - pts)
@@ -691,7 +692,7 @@ def facet_grid_entry_states(box: Box, entry_facet: int, points: int = ENTRY_GRID
 def entry_states_of(box: Box, entry_facet: int, rule: str = "central", spread: float = ENTRY_SPREAD) -> np.ndarray:
     """The entry states of ``entry_facet`` under ``risk.entry_states`` ``rule``: ``central``
     (:func:`facet_entry_states`, the facet centre and the points ``spread`` of the way to its corners)
-    or ``facet`` (:func:`facet_grid_entry_states`, the whole facet)."""
+    or ``facet`` (:func:`facet_grid_entry_states`, the whole facet; ``spread`` does not apply)."""
     if rule == "central":
         return facet_entry_states(box, entry_facet, spread)
     if rule == "facet":
@@ -715,7 +716,7 @@ def tile_entry_rollout_probabilities(
     (beyond the paper, docs/ARCHITECTURE.md §4.7 "Entry-conditioned outcomes"): as
     :func:`tile_rollout_probabilities` with the entry states :func:`facet_entry_states` of that facet,
     each playing the schedule built from it (``kwargs``: robust, input_box, max_time, substeps,
-    entry_states: ``facet`` for :func:`facet_grid_entry_states` instead)."""
+    entry_rule: ``facet`` for :func:`facet_grid_entry_states` instead)."""
     return tile_entries_rollout_probabilities(box, exit_facet, [entry_facet], solution, theta, dt, n_samples,
                                               [seed], spread, **kwargs)[int(entry_facet)]
 
@@ -734,12 +735,12 @@ def tile_entries_rollout_probabilities(
     input_box: Box | None = None,
     max_time: float = MAX_SCHEDULE_TIME_S,
     substeps: int = ROLLOUT_SUBSTEPS,
-    entry_states: str = "central",
+    entry_rule: str = "central",
 ) -> dict[int, ExitProbabilities]:
     """:func:`tile_entry_rollout_probabilities` for each of ``entry_facets`` (seed ``seeds[i]``, default
     the facet index), every entry's samples rolled out in one time loop (:func:`rollout_first_exit_entries`,
     the same counts as one call per entry facet). Per facet: ``n_samples`` split evenly over its entry
-    states (:func:`entry_states_of` with rule ``entry_states``; seeded per state, as
+    states (:func:`entry_states_of` with ``entry_rule``, ``risk.entry_states``; seeded per state, as
     :func:`tile_rollout_probabilities` does) and pooled."""
     if not getattr(solution, "admissible", False) or solution.model is None:
         raise ValueError("tile_entries_rollout_probabilities: the solution is inadmissible (no model / inputs)")
@@ -751,7 +752,7 @@ def tile_entries_rollout_probabilities(
     legs = robust_legs([leg], input_box) if robust else [leg]
     groups, schedules, samples, entries = [], [], [], []
     for j, seed in zip(facets, seeds):
-        pts = entry_states_of(box, j, entry_states, spread)
+        pts = entry_states_of(box, j, entry_rule, spread)
         per = max(1, n_samples // len(pts))
         sub = np.random.default_rng(seed).integers(0, 2**63 - 1, size=len(pts))
         groups.append((j, len(schedules), len(pts), per))

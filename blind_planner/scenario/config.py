@@ -360,11 +360,13 @@ def validate(raw: Any, source: str = "") -> dict:
                 problems.append((p, f"{reason}, got {v!r}"))
 
     rk = sc.get("risk")
-    if isinstance(rk, dict) and rk.get("entry_outcomes", "") is None:   # the documented default (DEFAULTS)
+    resolved = isinstance(rk, dict) and rk.get("entry_outcomes", "") is None
+    if resolved:   # the documented default (DEFAULTS)
         rk["entry_outcomes"] = "pooled" if rk.get("estimator") == "paper" else "conditioned"
     if isinstance(rk, dict) and rk.get("entry_states") == "facet" and rk.get("entry_outcomes") == "pooled":
+        why = " (unset: resolved from risk.estimator: paper)" if resolved else ""
         problems.append(("risk.entry_states", "facet places the entry states of conditioned outcomes; it needs "
-                                              "risk.entry_outcomes: conditioned, got entry_outcomes pooled"))
+                                              f"risk.entry_outcomes: conditioned, got entry_outcomes pooled{why}"))
     law = rk.get("theta_sampling") if isinstance(rk, dict) else None
     if law in ("empirical", "operating_point") and rk.get("theta_inflation") == "none":
         problems.append(("risk.theta_sampling", f"{law} needs risk.theta_inflation: identified (its law comes "

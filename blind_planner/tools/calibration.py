@@ -120,7 +120,7 @@ def crossed_facet(box: Box, x_in, x_out) -> int:
 
 def entry_offset(box: Box, facet: int, x) -> float:
     """How far ``x`` lies from the centre of ``facet`` along it: 0 at the centre, 1 on its border (the
-    estimator's entry states are at 0 and ``ENTRY_SPREAD``)."""
+    estimator's ``risk.entry_states: central`` states are at 0 and ``ENTRY_SPREAD``)."""
     axis, _ = facet_axis_side(int(facet))
     rel = np.abs(np.asarray(x, dtype=float) - box.center) / (box.size / 2)
     return float(np.max(np.delete(rel, axis))) if box.n > 1 else 0.0
@@ -651,7 +651,8 @@ def report_md(result: dict, summary: dict, command: str) -> str:
               *_counts_md(summary["by_direction"], ("source", "exit")), "",
               "## By intended exit and entry facet", "",
               *_counts_md(summary["by_exit_and_entry"], ("source", "exit", "entry")), "",
-              f"## By entry point (central: within {ENTRY_SPREAD} of the facet centre, where the estimator enters)",
+              f"## By entry point (central: within {ENTRY_SPREAD} of the facet centre, where the estimator enters with "
+              "risk.entry_states: central)",
               "", *_counts_md(summary["by_entry_offset"], ("source", "entry point")), "",
               "## Closed loops", "",
               "| run | result | traversal [s] | blind tiles | abstraction versions | wall [s] |",
