@@ -697,7 +697,7 @@ class AbstractionBuilder:
         head = repr((int(tile_id), int(k), self.blind_method, self.estimator, self.n_samples, self.risk_seed,
                      self.robust_schedule, *self._blind_time_rule()))
         if entry is not None:
-            head += repr(("entry", int(entry), *exit_probability_spread(), self.entry_rule))
+            head += repr(("entry", int(entry), *entry_state_parameters(), self.entry_rule))
         return head.encode() + b"".join(np.ascontiguousarray(a, dtype=float).tobytes() for a in arrays)
 
     def _solve_blind_facet(self, tile_id: int, box: Box, k: int, theta: ModelSet) -> BlindFacetSolution | None:
@@ -890,7 +890,7 @@ def _radii_cover(cached: ModelSet | None, theta: ModelSet) -> bool:
                for old, new in ((cached.eps_A, theta.eps_A), (cached.eps_B, theta.eps_B), (cached.eps_c, theta.eps_c)))
 
 
-def exit_probability_spread() -> tuple[float, int]:
+def entry_state_parameters() -> tuple[float, int]:
     """The entry-point spread of the conditioned rollouts' ``central`` states and the points per axis of
     their ``facet`` grid (part of their cache key)."""
     from blind_planner.blind.exit_probability import ENTRY_GRID, ENTRY_SPREAD
