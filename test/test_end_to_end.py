@@ -62,6 +62,8 @@ def test_run_succeeds_through_the_blind_region(runs):
     for node in ("identification", "ssp_planner", "controller"):
         lat = metrics["step_latency"][node]
         assert lat["real_time"] is False and lat["periods"] > 0 and 0 < lat["p50_ms"] <= lat["max_ms"]
+    for node in ("identification", "ssp_planner"):   # lockstep never gives a step up (the simulator re-sends)
+        assert metrics["step_latency"][node]["lost_steps"] == 0
 
 
 def test_gate_blinded_the_controller(runs):

@@ -10,6 +10,7 @@ flies seeds 0-9 (80 closed loops).
 from __future__ import annotations
 
 import itertools
+import json
 import os
 
 import numpy as np
@@ -25,13 +26,26 @@ DECISION_T = 2.85
 SEEDS = range(10) if os.environ.get("BLIND_PLANNER_LONG") == "1" else range(2)
 
 
+#: Closed loops flown in this module, by resolved scenario: the grid's seed-0 cell with 2000 samples and
+#: no refits is the scenario's own setting, which the ``runs`` fixture flies already.
+_FLOWN: dict[str, object] = {}
+
+
+def _flown(overrides: list[str]):
+    scenario = Scenario.load(FLIP, overrides)
+    key = json.dumps(scenario.data, sort_keys=True)
+    if key not in _FLOWN:
+        _FLOWN[key] = run_closed_loop(scenario)
+    return _FLOWN[key]
+
+
 def _metrics(overrides: list[str]) -> dict:
-    return run_closed_loop(Scenario.load(FLIP, overrides)).metrics
+    return _flown(overrides).metrics
 
 
 @pytest.fixture(scope="module")
 def runs():
-    return {lam: run_closed_loop(Scenario.load(FLIP, [f"risk.lambda={lam}"])) for lam in (1, 300)}
+    return {lam: _flown([f"risk.lambda={lam}"]) for lam in (1, 300)}
 
 
 def _assert_flip(low: dict, high: dict) -> None:

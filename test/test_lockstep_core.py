@@ -259,3 +259,44 @@ def test_real_time_joiner_does_not_wait_for_the_named_document():
     lockstep.add_pose(0, "x0")
     lockstep.add_document("abstraction", 2, "doc2")
     assert run(lockstep) == []                                       # lockstep waits for version 3
+
+
+def test_real_time_joiner_gives_up_steps_whose_inputs_never_come():
+    """skip_lost (real time): a complete later step means the earlier one's inputs were dropped (one
+    reliable writer per stream delivers in order), so the earlier steps are counted lost and skipped;
+    lockstep waits (the simulator re-sends)."""
+    for skip in (False, True):
+        j = planner_joiner(wait_for_documents=False, skip_lost=skip, pose_in_tick=True)
+        # tick 0 was sent before the subscription matched: it never comes
+        for k in (1, 2):
+            j.add_tick("identification", k * P, tick(k * P, pose=[float(k)], abstraction_version=0))
+        steps = run(j)
+        if not skip:
+            assert steps == [] and j.next_stamp == 0 and j.lost_steps == 0 and j.take_lost() == []
+            continue
+        assert [s.stamp for s in steps] == [P, 2 * P] and j.lost_steps == 1
+        assert j.take_lost() == [(0, P)] and j.take_lost() == []
+        # a gap in the middle: steps 3 and 4 lost, 5 resumes; the count is cumulative
+        j.add_tick("identification", 5 * P, tick(5 * P, pose=[5.0], abstraction_version=0))
+        assert [s.stamp for s in run(j)] == [5 * P]
+        assert j.lost_steps == 3 and j.take_lost() == [(3 * P, 5 * P)]
+        # a late tick of a lost step is a processed step's input now: not kept
+        assert not j.add_tick("identification", 3 * P, tick(3 * P, pose=[3.0], abstraction_version=0))
+
+
+def test_real_time_joiner_does_not_skip_a_step_still_waiting_for_an_input():
+    """A step whose pose is missing is lost only once a later pose has come (the pose topic is one
+    writer, in order), not because a later blind tick (another writer) is complete."""
+    j = StepJoiner(P, ("gate",), wait_for_previous=False, skip_lost=True)
+    j.add_tick("gate", 0, tick(0))
+    j.add_tick("gate", P, tick(P))
+    assert run(j) == [] and j.lost_steps == 0                       # poses 0 and 1 in flight
+    j.add_pose(0, "x0")
+    assert [s.stamp for s in run(j)] == [0]
+    j.add_tick("gate", 2 * P, tick(2 * P, observed=False))           # blind: complete without a pose
+    assert run(j) == [] and j.lost_steps == 0                       # pose 1 may still come
+    j.add_pose(3 * P, "x3")                                          # pose 1 overtaken: it was dropped
+    assert [s.stamp for s in run(j)] == [2 * P] and j.lost_steps == 1
+    assert j.take_lost() == [(P, 2 * P)]
+    j.add_tick("gate", 3 * P, tick(3 * P))
+    assert [(s.stamp, s.pose) for s in run(j)] == [(3 * P, "x3")] and j.lost_steps == 1

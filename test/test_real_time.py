@@ -2,7 +2,9 @@
 the controller commands every period without waiting for the identification → planner chain, and
 the run reports its deadline misses and the controller's latency."""
 
+import io
 import json
+import sys
 from pathlib import Path
 
 import pytest
@@ -55,3 +57,45 @@ def test_the_controller_commanded_every_period_and_the_run_reports_its_deadlines
     # answers to the simulator's re-sent step 0 (arming) add commands.
     assert m["deadline_misses"] <= steps // 2
     assert m["messages_received"]["/cmd_vel"] >= steps // 2
+
+
+#: A planner whose identification_tick subscription matches late: the wrapper creates it ``sys.argv[1]``
+#: seconds after the node (the simulator starts stepping when every node is in the graph, about 1.5 s
+#: after the planner's node exists), as a discovery that completes late for that one topic would.
+LATE_TICKS_PLANNER = """
+import sys
+from blind_planner.nodes import ssp_planner
+delay = float(sys.argv.pop(1))
+create = ssp_planner.SspPlanner.create_subscription
+
+def create_late(self, msg_type, topic, callback, qos, **kw):
+    if topic != ssp_planner.IDENTIFICATION_TICK:
+        return create(self, msg_type, topic, callback, qos, **kw)
+    def later():
+        timer.cancel()
+        create(self, msg_type, topic, callback, qos, **kw)
+    timer = self.create_timer(delay, later)
+
+ssp_planner.SspPlanner.create_subscription = create_late
+raise SystemExit(ssp_planner.main())
+"""
+
+
+def test_a_planner_whose_tick_subscription_matches_late_gives_the_missed_steps_up(tmp_path):
+    """Real time does not re-send: identification ticks sent before the planner's subscription matched
+    are gone. The planner gives those steps up as lost (counted, logged) and plans from the ticks that
+    come, instead of waiting for step 0 for ever (the controller then holds until the run times out)."""
+    from blind_planner.run import orchestrator
+    from blind_planner.scenario.config import Scenario
+
+    scenario = Scenario.load(SCENARIO, ["sim.lockstep=false", "sim.real_time_factor=1"])
+    out = tmp_path / "late"
+    argv = [sys.executable, "-c", LATE_TICKS_PLANNER, "4", "--ros-args", "--params-file",
+            str(out / "ssp_planner.params.yaml")]
+    outcome = orchestrator.run(scenario, out, launcher="module", handle_signals=False, wall_limit_s=120,
+                               command_overrides={"ssp_planner": argv}, err=io.StringIO())
+    log = (out / "logs" / "ssp_planner.log").read_text()
+    assert outcome.result.value == "succeeded", (outcome.metrics["failure_reason"], log[-2000:])
+    assert outcome.metrics["step_latency"]["ssp_planner"]["lost_steps"] >= 10, log[-2000:]
+    assert "lost (their inputs never arrived" in log
+    assert outcome.metrics["step_latency"]["identification"]["lost_steps"] == 0

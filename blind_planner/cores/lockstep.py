@@ -104,6 +104,13 @@ class StepJoiner:
     With ``wait_for_documents`` False (real time) a step does not wait for the document versions its
     ticks name: it gets the named version when it is in, else the newest one held (or None).
 
+    With ``skip_lost`` (real time) a step whose inputs will never come is given up: step k is *lost*
+    (counted in :attr:`lost_steps`, listed by :meth:`take_lost` for the node to log) when a tick or
+    pose it lacks has been overtaken by a later one from the same source. Each tick stream and the
+    pose topic is one reliable writer, which delivers in order, so the missing input was dropped (a
+    subscription that matched after it was sent, a history overflow). Lockstep never skips: the
+    simulator re-sends a step until it is answered, so every input comes in the end (§3).
+
     Usage::
 
         for step in joiner.ready():
@@ -124,7 +131,7 @@ class StepJoiner:
     def __init__(self, period_ns: int, ticks: Sequence[str], *, observed_from: str | None = None,
                  documents: Mapping[str, tuple[str, str]] | None = None, previous_input: bool = False,
                  wait_for_previous: bool = True, repeat_size: int = 256, pose_in_tick: bool = False,
-                 wait_for_documents: bool = True) -> None:
+                 wait_for_documents: bool = True, skip_lost: bool = False) -> None:
         if period_ns <= 0:
             raise ValueError(f"StepJoiner: period_ns must be positive, got {period_ns}")
         if not ticks:
@@ -142,6 +149,10 @@ class StepJoiner:
         self.previous_input = previous_input
         self.wait_for_previous = wait_for_previous
         self.wait_for_documents = wait_for_documents
+        self.skip_lost = skip_lost
+        #: Steps given up as lost (``skip_lost``), and the ``(first, resumed)`` stamps of each gap.
+        self.lost_steps = 0
+        self._lost: list[tuple[int, int]] = []
         self._previous = StampBuffer()
         self._repeats = RepeatCache(repeat_size)
         self.pose_in_tick = pose_in_tick
@@ -228,7 +239,39 @@ class StepJoiner:
     # -- steps ----------------------------------------------------------------------------------
     def pending(self) -> ReadyStep | None:
         """Step ``next_stamp`` if all its inputs are in, else None (does not move on)."""
-        stamp = self.next_stamp
+        return self._step_at(self.next_stamp)
+
+    def _skip_lost(self) -> None:
+        """``skip_lost``: give up step ``next_stamp`` and the following ones for as long as an input they
+        lack can no longer come (:meth:`_lost_for_good`)."""
+        first = self.next_stamp
+        while self._step_at(self.next_stamp) is None and self._lost_for_good(self.next_stamp):
+            self.next_stamp += self.period_ns
+            self.lost_steps += 1
+            for buf in (*self._ticks.values(), self._poses):
+                buf.prune_before(self.next_stamp)
+        if self.next_stamp != first:
+            self._lost.append((first, self.next_stamp))
+
+    def _lost_for_good(self, stamp: int) -> bool:
+        """True when incomplete step ``stamp`` lacks a tick or pose whose writer has already delivered a
+        later one (each stream and the pose topic are one reliable writer each, in order). Missing
+        documents or previous inputs never make a step lost (real time does not wait for them)."""
+        missing = [buf for buf in self._ticks.values() if stamp not in buf]
+        if missing:
+            return all(any(k > stamp for k in buf.stamps()) for buf in missing)
+        tick = self._ticks[self.observed_from].get(stamp)
+        if tick["observed"] and (not self.pose_in_tick or tick.get("pose") is None) and stamp not in self._poses:
+            return any(k > stamp for k in self._poses.stamps())
+        return False
+
+    def take_lost(self) -> list[tuple[int, int]]:
+        """Gaps given up since the last call: ``(first lost stamp, stamp resumed at)``."""
+        out, self._lost = self._lost, []
+        return out
+
+    def _step_at(self, stamp: int) -> ReadyStep | None:
+        """Step ``stamp`` if all its inputs are in, else None."""
         if any(stamp not in buf for buf in self._ticks.values()):
             return None
         ticks = {name: buf.get(stamp) for name, buf in self._ticks.items()}
@@ -260,9 +303,15 @@ class StepJoiner:
     def ready(self) -> Iterator[ReadyStep]:
         """Yield every step whose inputs are complete, in stamp order.
 
-        Call :meth:`finish` on each before taking the next (a RuntimeError otherwise).
+        Call :meth:`finish` on each before taking the next (a RuntimeError otherwise). With
+        ``skip_lost`` the steps whose inputs can no longer come are given up first.
         """
-        while (step := self.pending()) is not None:
+        while True:
+            if self.skip_lost:
+                self._skip_lost()
+            step = self.pending()
+            if step is None:
+                return
             yield step
             if not self.is_processed(step.stamp):
                 raise RuntimeError(f"StepJoiner: step {step.stamp} was not finished")

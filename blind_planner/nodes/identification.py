@@ -55,7 +55,7 @@ class Identification(StepNode, Node):
         self.build_process = None if self.lockstep else BuildProcess(self.scenario.data)
         # step k: gate tick k, pose k if observed, and cmd_vel k-1 (waited for in lockstep only)
         self.joiner = StepJoiner(self.dt_ns, ("gate",), previous_input=True, wait_for_previous=self.lockstep,
-                                 pose_in_tick=True)
+                                 pose_in_tick=True, skip_lost=not self.lockstep)
         self.abstraction_pub = self.create_publisher(String, ABSTRACTION, DOCUMENT_QOS)
         self.tick_pub = self.create_publisher(String, IDENTIFICATION_TICK, STEP_QOS)
         self.create_subscription(String, GATE_TICK, self._on_tick, STEP_QOS)

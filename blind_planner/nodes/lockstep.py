@@ -79,8 +79,9 @@ class StepNode:
             fn()
 
     def latency_payload(self) -> dict:
-        """The ``event: latency`` status fields (per-step latency summary; the controller adds counters)."""
-        return {**self.latency.summary(), "real_time": not self.lockstep}
+        """The ``event: latency`` status fields (per-step latency summary and the steps given up as lost
+        in real time; the controller has its own counters)."""
+        return {**self.latency.summary(), "lost_steps": self.joiner.lost_steps, "real_time": not self.lockstep}
 
     def _report_latency(self) -> None:
         """``event: latency`` status when it changed (metrics.json ``step_latency``)."""
@@ -103,6 +104,11 @@ class StepNode:
     def _report_counters(self, soon: bool = False) -> None:
         """Publish the rejection and pose-conflict counts when they changed (at most every
         COUNTERS_PERIOD_S when called for a new rejection; the timer sends what is left)."""
+        for first, resumed in self.joiner.take_lost() if hasattr(self, "joiner") else ():
+            self.get_logger().warning(f"steps t = {first / 1e9:g} s to {(resumed - self.dt_ns) / 1e9:g} s lost "
+                                      f"(their inputs never arrived; a subscription that matched late?): "
+                                      f"resumed at t = {resumed / 1e9:g} s, real time does not wait for them "
+                                      f"[{self.joiner.lost_steps} lost so far]")
         for stamp, used, other in self.joiner.take_conflicts() if hasattr(self, "joiner") else ():
             self.get_logger().error(f"pose conflict at stamp {stamp} ns: the gate's pose is "
                                     f"{None if used is None else list(map(float, used))}, another publisher "

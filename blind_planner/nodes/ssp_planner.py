@@ -54,7 +54,7 @@ class SspPlanner(StepNode, Node):
         # step k: identification tick k, pose k if observed, and the abstraction version it names
         self.joiner = StepJoiner(self.dt_ns, ("identification",), pose_in_tick=True,
                                  documents={"abstraction": ("identification", "abstraction_version")},
-                                 wait_for_documents=self.lockstep)
+                                 wait_for_documents=self.lockstep, skip_lost=not self.lockstep)
         self.last_used_abstraction = 0
         #: real time: replans run on a worker thread (the newest step wins); the lock covers the core
         self.core_lock = threading.Lock()

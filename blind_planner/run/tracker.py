@@ -41,6 +41,9 @@ FAILURE_EVENTS = {
 
 #: The fields of the controller's ``event: latency`` status kept in metrics.json (controller_latency).
 LATENCY_FIELDS = ("periods", "p50_ms", "p99_ms", "max_ms", "skipped", "forced", "real_time")
+#: ... and of every step node's (step_latency): identification and the planner add the steps they gave
+#: up as lost in real time (their inputs never came, docs/ARCHITECTURE.md §3 "Real time").
+STEP_LATENCY_FIELDS = LATENCY_FIELDS + ("lost_steps",)
 
 #: The input topic whose rejections the gate's and simulator's status ``rejected`` counts.
 _INPUT_TOPIC = {"observation_gate": "ground_truth/pose", "quadrotor_sim": "cmd_vel"}
@@ -376,7 +379,7 @@ class RunTracker:
         if node == "quadrotor_sim" and isinstance(misses, int) and not isinstance(misses, bool):
             self.deadline_misses = max(self.deadline_misses or 0, misses)
         if event == "latency":
-            self.step_latency[node] = {k: data.get(k) for k in LATENCY_FIELDS if k in data}
+            self.step_latency[node] = {k: data.get(k) for k in STEP_LATENCY_FIELDS if k in data}
             if node == "controller":
                 self.controller_latency = {k: data.get(k) for k in LATENCY_FIELDS}
 
