@@ -61,6 +61,14 @@ def test_tracker_rules(oracle_world):
     assert t.observed(x, a) == 0                                  # a lost gap is no dropout
     assert t.missing(u) and t.observed(x, a) == 1
     assert not DropoutTracker(0, s.dt).missing(u)                 # 0: every missing pose is sight loss
+    # steps it never saw (lost in real time): no dead reckoning across them, until the next pose
+    skipped = DropoutTracker(3, s.dt)
+    skipped.observed(x, a)
+    assert skipped.missing(u) and skipped.in_dropout
+    state = skipped.state.copy()
+    skipped.skipped(1)
+    assert not skipped.missing(u) and skipped.lost and np.array_equal(skipped.state, state)
+    assert skipped.observed(x, a) == 0 and skipped.missing(u)     # a pose ends it: dead reckoning again
     # A tile without an identified model: no prediction, the last pose is kept.
     no_model = DropoutTracker(3, s.dt)
     a_unidentified = AbstractionBuilder(s).build(0)

@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-from blind_planner.cores.lockstep import RepeatCache, StampBuffer, StepJoiner
+from blind_planner.cores.lockstep import RepeatCache, StampBuffer, StepJoiner, tick_stamp_problem
 
 P = 50_000_000  # period, ns
 
@@ -300,3 +300,37 @@ def test_real_time_joiner_does_not_skip_a_step_still_waiting_for_an_input():
     assert j.take_lost() == [(P, 2 * P)]
     j.add_tick("gate", 3 * P, tick(3 * P))
     assert [(s.stamp, s.pose) for s in run(j)] == [(3 * P, "x3")] and j.lost_steps == 1
+
+
+def test_a_long_gap_is_given_up_in_one_jump_and_identifications_previous_input_survives_it():
+    """identification's joiner (previous input not waited for, pose in the tick): ten million lost
+    steps are one jump to the next tick in (one pass, not one per step), and the resumed step gets the
+    newest command at or before its previous stamp."""
+    j = StepJoiner(P, ("gate",), previous_input=True, wait_for_previous=False, pose_in_tick=True, skip_lost=True)
+    j.add_tick("gate", 0, tick(0, pose=[0.0]))
+    assert [s.stamp for s in run(j)] == [0]
+    j.add_input(0, "u0")
+    far = 10_000_000 * P
+    j.add_tick("gate", far, tick(far, pose=[1.0]))
+    (step,) = run(j)
+    assert step.stamp == far and step.previous == "u0" and list(step.pose) == [1.0]
+    assert j.lost_steps == 10_000_000 - 1 and j.take_lost() == [(P, far)]
+
+
+def test_a_tick_without_its_pose_waits_for_the_topic_and_skip_lost_needs_one_stream():
+    """pose_in_tick: an observed tick without a pose falls back to the topic, where a second publisher
+    may be (no order to rely on): a later tick does not make it lost."""
+    j = planner_joiner(wait_for_documents=False, skip_lost=True, pose_in_tick=True)
+    j.add_tick("identification", 0, tick(0, abstraction_version=0))                 # observed, no pose
+    j.add_tick("identification", P, tick(P, pose=[1.0], abstraction_version=0))
+    assert run(j) == [] and j.lost_steps == 0
+    j.add_pose(0, [0.0])
+    assert [s.stamp for s in run(j)] == [0, P]
+    with pytest.raises(ValueError, match="skip_lost needs exactly one tick stream"):
+        StepJoiner(P, ("identification", "planner"), skip_lost=True)
+
+
+def test_tick_stamps_off_the_grid_or_after_the_run_are_named():
+    assert tick_stamp_problem(3 * P, P, 10 * P) is None and tick_stamp_problem(10 * P, P, 10 * P) is None
+    assert "not a multiple of the step period" in tick_stamp_problem(P // 2, P, 10 * P)
+    assert "after the run's last step" in tick_stamp_problem(11 * P, P, 10 * P)

@@ -95,10 +95,17 @@ def test_node_survives_malformed_messages(node, topics, expected, node_processes
     if node == "identification":
         ticks = h.record("blind_planner/identification_tick", String)
         assert h.wait_matched(["blind_planner/identification_tick"], 30.0)
+        # well-formed gate ticks whose stamp is no step of the run (off the grid, wall-clock time) are
+        # bad ticks too: a real-time joiner would give up every step before one it kept
+        for stamp in (1, 1_765_000_000 * 10**9):
+            pubs["blind_planner/gate_tick"].publish(encode_json("blind_planner/tick", {
+                "node": "observation_gate", "stamp_ns": stamp, "observed": True, "dropped": False}))
         pubs["pose"].publish(state_to_pose([0.5, 3.0], 0))
         pubs["blind_planner/gate_tick"].publish(encode_json("blind_planner/tick", {
             "node": "observation_gate", "stamp_ns": 0, "observed": True, "dropped": False}))
         assert h.spin_until(lambda: len(ticks) >= 1, 60.0), proc.output()
+        assert h.spin_until(lambda: "is not a multiple of the step period" in proc.output()
+                            and "after the run's last step" in proc.output(), 30.0), proc.output()[-3000:]
     assert proc.alive()
 
 

@@ -66,6 +66,12 @@ class DropoutTracker:
         self.model = info.model if info is not None else None
         return ended
 
+    def skipped(self, steps: int) -> None:
+        """``steps`` steps passed that this tracker never saw (given up as lost in real time): the state
+        cannot be dead-reckoned across them, so until the next pose a missing one is sight loss."""
+        self.gap += int(steps)
+        self.lost = True
+
     def missing(self, u_prev) -> bool:
         """A missing pose; ``u_prev`` ``(m,)`` is the command applied over the previous period.
 

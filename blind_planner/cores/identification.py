@@ -375,6 +375,12 @@ class IdentificationCore:
                        "residual_rms": res.residual_rms, "condition": res.condition_number})
         return True
 
+    def note_lost_steps(self, steps: int) -> None:
+        """``steps`` steps before the next :meth:`step` were given up as lost (real time: their ticks
+        never arrived, docs/ARCHITECTURE.md §3 "Real time"): no dead reckoning across them
+        (:meth:`DropoutTracker.skipped`); the samples pair only poses one period apart anyway."""
+        self.dropouts.skipped(steps)
+
     def step(self, t_ns: int, x: np.ndarray | None, u_prev: np.ndarray | None) -> IdentificationOutput:
         t = t_ns * 1e-9
         events: list[dict] = []

@@ -104,12 +104,16 @@ class StepJoiner:
     With ``wait_for_documents`` False (real time) a step does not wait for the document versions its
     ticks name: it gets the named version when it is in, else the newest one held (or None).
 
-    With ``skip_lost`` (real time) a step whose inputs will never come is given up: step k is *lost*
-    (counted in :attr:`lost_steps`, listed by :meth:`take_lost` for the node to log) when a tick or
-    pose it lacks has been overtaken by a later one from the same source. Each tick stream and the
-    pose topic is one reliable writer, which delivers in order, so the missing input was dropped (a
-    subscription that matched after it was sent, a history overflow). Lockstep never skips: the
-    simulator re-sends a step until it is answered, so every input comes in the end (§3).
+    With ``skip_lost`` (real time; one tick stream) a step whose inputs will never come is given up:
+    step k is *lost* (counted in :attr:`lost_steps`, listed by :meth:`take_lost` for the node to log)
+    when its tick is missing and a later tick is in, or, without ``pose_in_tick``, when its pose is
+    missing and a later pose is in. The tick stream (and the pose topic) is one reliable writer, which
+    delivers in order, so the missing input was dropped (a subscription that matched after it was sent,
+    a history overflow); stamps off the step grid or beyond the run must be rejected before they get
+    here (:func:`tick_stamp_problem`). With ``pose_in_tick`` a tick without its pose waits for the topic
+    (a second publisher may be on it: no order to rely on). The steps of a gap are never processed (an
+    input for them is ignored like a repeat's) and have no outputs to repeat. Lockstep never skips:
+    the simulator re-sends a step until it is answered, so every input comes in the end (§3).
 
     Usage::
 
@@ -127,6 +131,8 @@ class StepJoiner:
     #: Topic poses kept per unprocessed stamp, and processed steps' poses remembered, for conflicts.
     MAX_TOPIC_POSES = 8
     RECENT_POSES = 256
+    #: Gaps kept for :meth:`take_lost` between two calls (the count goes on).
+    MAX_GAPS = 64
 
     def __init__(self, period_ns: int, ticks: Sequence[str], *, observed_from: str | None = None,
                  documents: Mapping[str, tuple[str, str]] | None = None, previous_input: bool = False,
@@ -136,6 +142,8 @@ class StepJoiner:
             raise ValueError(f"StepJoiner: period_ns must be positive, got {period_ns}")
         if not ticks:
             raise ValueError("StepJoiner: at least one tick stream is required")
+        if skip_lost and len(ticks) != 1:
+            raise ValueError(f"StepJoiner: skip_lost needs exactly one tick stream, got {list(ticks)}")
         self.period_ns = int(period_ns)
         self.observed_from = ticks[0] if observed_from is None else observed_from
         self.doc_refs = dict(documents or {})
@@ -150,9 +158,9 @@ class StepJoiner:
         self.wait_for_previous = wait_for_previous
         self.wait_for_documents = wait_for_documents
         self.skip_lost = skip_lost
-        #: Steps given up as lost (``skip_lost``), and the ``(first, resumed)`` stamps of each gap.
+        #: Steps given up as lost (``skip_lost``).
         self.lost_steps = 0
-        self._lost: list[tuple[int, int]] = []
+        self._lost: list[tuple[int, int]] = []   # (first lost stamp, stamp resumed at), up to MAX_GAPS
         self._previous = StampBuffer()
         self._repeats = RepeatCache(repeat_size)
         self.pose_in_tick = pose_in_tick
@@ -164,14 +172,15 @@ class StepJoiner:
 
     # -- inputs ---------------------------------------------------------------------------------
     def is_processed(self, stamp_ns: int) -> bool:
-        """True if step ``stamp_ns`` was already processed (an input for it is a repeat)."""
+        """True if step ``stamp_ns`` was already processed or given up as lost (an input for it is a
+        repeat, or too late)."""
         return stamp_ns < self.next_stamp
 
     def add_tick(self, stream: str, stamp_ns: int, tick: Mapping) -> bool:
         """Buffer tick ``stamp_ns`` of ``stream`` (the first one for a stamp wins).
 
-        False when the step is already processed: nothing is kept, and the node answers the repeat
-        with :meth:`repeated` (or ignores it).
+        False when the step is already processed (or lost): nothing is kept, and the node answers the
+        repeat with :meth:`repeated` (nothing for a lost step) or ignores it.
         """
         if self.is_processed(stamp_ns):
             return False
@@ -242,26 +251,33 @@ class StepJoiner:
         return self._step_at(self.next_stamp)
 
     def _skip_lost(self) -> None:
-        """``skip_lost``: give up step ``next_stamp`` and the following ones for as long as an input they
-        lack can no longer come (:meth:`_lost_for_good`)."""
+        """``skip_lost``: give up step ``next_stamp`` and the following ones while they are incomplete
+        and :meth:`_lost_for_good`. A missing tick jumps straight to the first buffered later tick's step
+        (every step in between lacks its tick too), so a gap costs one pass whatever its length."""
         first = self.next_stamp
         while self._step_at(self.next_stamp) is None and self._lost_for_good(self.next_stamp):
-            self.next_stamp += self.period_ns
-            self.lost_steps += 1
+            (ticks,) = self._ticks.values()
+            later = [k for k in ticks.stamps() if k > self.next_stamp]
+            if self.next_stamp not in ticks and later:
+                steps = -(-(later[0] - self.next_stamp) // self.period_ns)   # ceil: stay on the grid
+            else:
+                steps = 1
+            self.next_stamp += steps * self.period_ns
+            self.lost_steps += steps
             for buf in (*self._ticks.values(), self._poses):
                 buf.prune_before(self.next_stamp)
-        if self.next_stamp != first:
+        if self.next_stamp != first and len(self._lost) < self.MAX_GAPS:
             self._lost.append((first, self.next_stamp))
 
     def _lost_for_good(self, stamp: int) -> bool:
-        """True when incomplete step ``stamp`` lacks a tick or pose whose writer has already delivered a
-        later one (each stream and the pose topic are one reliable writer each, in order). Missing
-        documents or previous inputs never make a step lost (real time does not wait for them)."""
-        missing = [buf for buf in self._ticks.values() if stamp not in buf]
-        if missing:
-            return all(any(k > stamp for k in buf.stamps()) for buf in missing)
-        tick = self._ticks[self.observed_from].get(stamp)
-        if tick["observed"] and (not self.pose_in_tick or tick.get("pose") is None) and stamp not in self._poses:
+        """True when incomplete step ``stamp`` lacks its tick and a later tick is in, or (without
+        ``pose_in_tick``) lacks its pose and a later pose is in. Missing documents or previous inputs
+        never make a step lost (real time does not wait for them)."""
+        (ticks,) = self._ticks.values()
+        if stamp not in ticks:
+            return any(k > stamp for k in ticks.stamps())
+        tick = ticks.get(stamp)
+        if tick["observed"] and not self.pose_in_tick and stamp not in self._poses:
             return any(k > stamp for k in self._poses.stamps())
         return False
 
@@ -345,6 +361,17 @@ class StepJoiner:
         out["pose"] = self._poses.stamps()
         out["previous"] = self._previous.stamps()
         return out
+
+
+def tick_stamp_problem(stamp_ns: int, period_ns: int, last_ns: int) -> str | None:
+    """Why a tick's ``stamp_ns`` cannot be a step's (off the grid ``k * period_ns``, or after
+    ``last_ns``, the run's last step), or None. A real-time joiner gives up every step before a tick it
+    keeps, so such a stamp must be rejected before it reaches one."""
+    if stamp_ns % period_ns:
+        return f"stamp_ns {stamp_ns} is not a multiple of the step period {period_ns} ns"
+    if stamp_ns > last_ns:
+        return f"stamp_ns {stamp_ns} is after the run's last step ({last_ns} ns, sim.max_sim_time)"
+    return None
 
 
 def _as_pose(values: Sequence[float]) -> np.ndarray:

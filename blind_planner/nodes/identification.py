@@ -56,6 +56,7 @@ class Identification(StepNode, Node):
         # step k: gate tick k, pose k if observed, and cmd_vel k-1 (waited for in lockstep only)
         self.joiner = StepJoiner(self.dt_ns, ("gate",), previous_input=True, wait_for_previous=self.lockstep,
                                  pose_in_tick=True, skip_lost=not self.lockstep)
+        self._lost_told = 0   # the joiner's lost steps the core has been told of
         self.abstraction_pub = self.create_publisher(String, ABSTRACTION, DOCUMENT_QOS)
         self.tick_pub = self.create_publisher(String, IDENTIFICATION_TICK, STEP_QOS)
         self.create_subscription(String, GATE_TICK, self._on_tick, STEP_QOS)
@@ -103,6 +104,9 @@ class Identification(StepNode, Node):
             stamp, observed = step.stamp, step.observed
             pose = step.pose   # one outside the workspace is the core's to handle (noise at a wall)
             with self.core_lock:
+                if self.joiner.lost_steps > self._lost_told:   # real time: steps given up before this one
+                    self.core.note_lost_steps(self.joiner.lost_steps - self._lost_told)
+                    self._lost_told = self.joiner.lost_steps
                 out = self.core.step(stamp, pose, step.previous)
                 build = self.core.take_build_request()
                 # real time: the current tile's model goes with the tick, ahead of the abstraction

@@ -105,10 +105,12 @@ class StepNode:
         """Publish the rejection and pose-conflict counts when they changed (at most every
         COUNTERS_PERIOD_S when called for a new rejection; the timer sends what is left)."""
         for first, resumed in self.joiner.take_lost() if hasattr(self, "joiner") else ():
-            self.get_logger().warning(f"steps t = {first / 1e9:g} s to {(resumed - self.dt_ns) / 1e9:g} s lost "
-                                      f"(their inputs never arrived; a subscription that matched late?): "
-                                      f"resumed at t = {resumed / 1e9:g} s, real time does not wait for them "
-                                      f"[{self.joiner.lost_steps} lost so far]")
+            last = resumed - self.dt_ns
+            span = f"t = {first / 1e9:g} s" if last == first else f"t = {first / 1e9:g} s to {last / 1e9:g} s"
+            self.get_logger().warning(f"step(s) {span} lost (their inputs never arrived; a subscription that "
+                                      f"matched late?): resumed at t = {resumed / 1e9:g} s, real time does not "
+                                      f"wait for them [{self.joiner.lost_steps} lost so far]",
+                                      throttle_duration_sec=LOG_THROTTLE_S)
         for stamp, used, other in self.joiner.take_conflicts() if hasattr(self, "joiner") else ():
             self.get_logger().error(f"pose conflict at stamp {stamp} ns: the gate's pose is "
                                     f"{None if used is None else list(map(float, used))}, another publisher "
@@ -136,12 +138,19 @@ class StepNode:
 
     def decode_tick(self, msg, topic: str, required: tuple = ()) -> dict | None:
         """Decode a lockstep tick with :func:`msg_adapters.ticks.decode_tick` (``required`` keys typed,
-        ``excitation_u`` null or m finite numbers); None (logged) when it is invalid."""
+        ``excitation_u`` null or m finite numbers) and check its stamp is a step of the run
+        (:func:`~blind_planner.cores.lockstep.tick_stamp_problem`); None (logged) when it is invalid."""
+        from blind_planner.cores.lockstep import tick_stamp_problem
         from msg_adapters import decode_tick
         from msg_adapters.errors import MessageError
 
         try:
-            return decode_tick(msg, topic, required, self.m, self.n)
+            tick = decode_tick(msg, topic, required, self.m, self.n)
+            problem = tick_stamp_problem(int(tick["stamp_ns"]), self.dt_ns,
+                                         self.scenario.max_sim_time_ns + self.dt_ns)
+            if problem is not None:
+                raise MessageError(problem, topic)
+            return tick
         except MessageError as exc:
             self.reject(topic, "a bad tick", exc)
             return None
