@@ -323,9 +323,10 @@ class StepJoiner:
         ``skip_lost`` the steps whose inputs can no longer come are given up first.
         """
         while True:
-            if self.skip_lost:
-                self._skip_lost()
             step = self.pending()
+            if step is None and self.skip_lost:
+                self._skip_lost()
+                step = self.pending()
             if step is None:
                 return
             yield step
@@ -365,8 +366,8 @@ class StepJoiner:
 
 def tick_stamp_problem(stamp_ns: int, period_ns: int, last_ns: int) -> str | None:
     """Why a tick's ``stamp_ns`` cannot be a step's (off the grid ``k * period_ns``, or after
-    ``last_ns``, the run's last step), or None. A real-time joiner gives up every step before a tick it
-    keeps, so such a stamp must be rejected before it reaches one."""
+    ``last_ns``, the run's last step, ``Scenario.max_stamp_ns``), or None. A real-time joiner gives up
+    every step before a tick it keeps, so such a stamp must be rejected before it reaches one."""
     if stamp_ns % period_ns:
         return f"stamp_ns {stamp_ns} is not a multiple of the step period {period_ns} ns"
     if stamp_ns > last_ns:

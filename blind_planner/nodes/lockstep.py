@@ -146,8 +146,7 @@ class StepNode:
 
         try:
             tick = decode_tick(msg, topic, required, self.m, self.n)
-            problem = tick_stamp_problem(int(tick["stamp_ns"]), self.dt_ns,
-                                         self.scenario.max_sim_time_ns + self.dt_ns)
+            problem = tick_stamp_problem(int(tick["stamp_ns"]), self.dt_ns, self.scenario.max_stamp_ns)
             if problem is not None:
                 raise MessageError(problem, topic)
             return tick
